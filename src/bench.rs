@@ -1,0 +1,209 @@
+//! `harl bench`: ground-truth labelling throughput (frames/s) and peak memory on
+//! generated logs of two lengths, each run in its own `harl label` process, side by side
+//! with the Python peer (`tools/peer_label.py`: the public `mcap` reader with numpy and
+//! scipy applying the same rules) on the same files in the same run.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use crate::config::{Compression, Config};
+use crate::error::Error;
+use crate::pipeline::Report;
+
+/// mcap write options from the configuration and thread count.
+pub fn write_options(config: &Config, threads: usize) -> mcap::WriteOptions {
+    let compression = match config.output.compression {
+        Compression::Zstd => Some(mcap::Compression::Zstd),
+        Compression::Lz4 => Some(mcap::Compression::Lz4),
+        Compression::None => None,
+    };
+    mcap::WriteOptions::new()
+        .compression(compression)
+        .chunk_size(Some(config.output.chunk_size))
+        .library(concat!("harl ", env!("CARGO_PKG_VERSION")))
+        // One thread: compress inline; more: zstd's own workers.
+        .compression_threads(if threads <= 1 { 0 } else { threads as u32 })
+}
+
+/// Peak resident memory of this process (VmHWM), where the OS tells it.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// The run summary `harl label --summary-json` writes.
+pub fn report_json(report: &Report, seconds: f64) -> String {
+    let value = serde_json::json!({
+        "frames": report.frames,
+        "labelled": report.labelled,
+        "unsafe_frames": report.unsafe_frames,
+        "skipped": report.skipped,
+        "copied_messages": report.copied_messages,
+        "undecodable_messages": report.undecodable,
+        "stopped_early": report.stopped_early,
+        "reward_min": report.reward_min,
+        "reward_max": report.reward_max,
+        "reward_mean": if report.labelled > 0 { report.reward_sum / report.labelled as f64 } else { 0.0 },
+        "seconds": seconds,
+        "frames_per_s": report.frames as f64 / seconds.max(1e-9),
+        "peak_rss_bytes": peak_rss_bytes(),
+    });
+    format!("{value}\n")
+}
+
+/// Flags of `harl bench`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Frames of the shorter log (10 Hz); the longer one has `--scale` times as many.
+    #[arg(long, default_value_t = 2_000)]
+    pub frames: u64,
+    /// How much longer the second log is.
+    #[arg(long, default_value_t = 10)]
+    pub scale: u64,
+    /// Where the logs are generated (kept for reruns).
+    #[arg(long, default_value = "target/bench")]
+    pub dir: PathBuf,
+    /// The Python peer to run beside harl; skipped when the file is absent.
+    #[arg(long, default_value = "tools/peer_label.py")]
+    pub peer: PathBuf,
+    /// Python interpreter for the peer.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// Runs of each measurement; the best is reported.
+    #[arg(long, default_value_t = 3)]
+    pub runs: u32,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Measure {
+    frames: u64,
+    fps: f64,
+    rss_mib: f64,
+}
+
+fn measure_harl(log: &Path, out: &Path, sidecar: bool, runs: u32) -> Result<Measure, Error> {
+    let exe = std::env::current_exe()
+        .map_err(|e| Error::Usage(format!("cannot find harl itself: {e}")))?;
+    let json = out.with_extension("summary.json");
+    let mut best = Measure::default();
+    for _ in 0..runs {
+        let mut cmd = Command::new(&exe);
+        cmd.arg("label")
+            .arg(log)
+            .arg("-o")
+            .arg(out)
+            .arg("--quiet")
+            .arg("--threads")
+            .arg("1");
+        cmd.arg("--summary-json").arg(&json);
+        if sidecar {
+            cmd.arg("--sidecar");
+        }
+        let status = cmd
+            .status()
+            .map_err(|e| Error::Usage(format!("cannot run harl label: {e}")))?;
+        if !status.success() {
+            return Err(Error::Usage(format!(
+                "harl label {} failed: {status}",
+                log.display()
+            )));
+        }
+        let text = std::fs::read_to_string(&json).unwrap_or_default();
+        let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+        let m = Measure {
+            frames: v["frames"].as_u64().unwrap_or(0),
+            fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
+            rss_mib: v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1 << 20) as f64,
+        };
+        if m.fps > best.fps {
+            best = m;
+        }
+    }
+    Ok(best)
+}
+
+fn measure_peer(args: &BenchArgs, log: &Path) -> Option<Measure> {
+    let mut best: Option<Measure> = None;
+    for _ in 0..args.runs {
+        let out = Command::new(&args.python)
+            .arg(&args.peer)
+            .arg(log)
+            .output()
+            .ok()?;
+        if !out.status.success() {
+            eprintln!(
+                "harl bench: the peer failed: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+            return None;
+        }
+        let text = String::from_utf8_lossy(&out.stdout);
+        let v: serde_json::Value = serde_json::from_str(text.lines().last().unwrap_or("")).ok()?;
+        let m = Measure {
+            frames: v["frames"].as_u64().unwrap_or(0),
+            fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
+            rss_mib: v["peak_rss_mib"].as_f64().unwrap_or(0.0),
+        };
+        if best.is_none_or(|b| m.fps > b.fps) {
+            best = Some(m);
+        }
+    }
+    best
+}
+
+/// Runs the benchmark and prints a table.
+pub fn run(args: &BenchArgs) -> Result<(), Error> {
+    std::fs::create_dir_all(&args.dir).map_err(|e| Error::Write {
+        file: args.dir.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let peer = args.peer.exists();
+    if !peer {
+        eprintln!(
+            "harl bench: {} not found: the peer is skipped",
+            args.peer.display()
+        );
+    }
+    println!(
+        "{:>8}  {:>11}  {:>10}  {:>13}  {:>10}  {:>11}  {:>9}  {:>8}",
+        "frames",
+        "harl fps",
+        "harl MiB",
+        "sidecar fps",
+        "sidecar MiB",
+        "peer fps",
+        "peer MiB",
+        "speedup"
+    );
+    for frames in [args.frames, args.frames * args.scale] {
+        let log = args.dir.join(format!("synth-{frames}.mcap"));
+        if !log.exists() {
+            eprintln!("harl bench: generating {}", log.display());
+            crate::synth::write_file(&log, frames, 1)?;
+        }
+        let out = args.dir.join(format!("synth-{frames}.labelled.mcap"));
+        let full = measure_harl(&log, &out, false, args.runs)?;
+        let side = measure_harl(
+            &log,
+            &args.dir.join(format!("synth-{frames}.sidecar.mcap")),
+            true,
+            args.runs,
+        )?;
+        let p = if peer { measure_peer(args, &log) } else { None };
+        let (pf, pm, speedup) = match p {
+            Some(p) => (
+                format!("{:.0}", p.fps),
+                format!("{:.1}", p.rss_mib),
+                format!("{:.1}x", full.fps / p.fps),
+            ),
+            None => ("-".into(), "-".into(), "-".into()),
+        };
+        println!(
+            "{:>8}  {:>11.0}  {:>10.1}  {:>13.0}  {:>10.1}  {:>11}  {:>9}  {:>8}",
+            full.frames, full.fps, full.rss_mib, side.fps, side.rss_mib, pf, pm, speedup
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,233 @@
+//! `harl`: the labeller and its tools. Parses flags, sets up logging and progress, calls
+//! the library, maps errors to exit statuses (0 ok, 1 output failure, 2 usage or
+//! configuration, 3 bad input, 75 transient).
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use clap::{Parser, Subcommand};
+use harl::pipeline::{LabelOptions, Progress, Quiet, Report};
+use harl::{Config, Error};
+
+#[derive(Parser)]
+#[command(
+    name = "harl",
+    version,
+    about = "Human-Aligned Reward Labelling for MCAP driving logs"
+)]
+struct Cli {
+    /// More log output on stderr (-v info, -vv debug, -vvv trace).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Label every camera frame of a log with a reward.
+    Label(LabelArgs),
+    /// Print the full default configuration as TOML.
+    Config,
+    /// Show a log's channels, counts and time range (and label statistics).
+    Inspect {
+        /// The MCAP log, or - for stdin.
+        file: String,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Measure labelling throughput and peak memory on generated logs.
+    Bench(harl::bench::BenchArgs),
+    /// Write a synthetic log with the default topics (for trying harl and benchmarks).
+    Synth {
+        /// Output file.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Camera frames (10 Hz).
+        #[arg(long, default_value_t = 600)]
+        frames: u64,
+        /// Seed of the scene's variety.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+#[derive(clap::Args)]
+struct LabelArgs {
+    /// Input MCAP log, or - for stdin.
+    input: String,
+    /// Output MCAP log, or - for stdout.
+    #[arg(short, long)]
+    output: String,
+    /// A TOML file overriding any default (see `harl config`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Write only harl's channels, not the input's records.
+    #[arg(long)]
+    sidecar: bool,
+    /// Label what is readable of a truncated or corrupt log, and say where it stopped.
+    #[arg(long)]
+    recover: bool,
+    /// Threads for compression and inference (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// No progress bar and no summary line.
+    #[arg(short, long)]
+    quiet: bool,
+    /// Also write the run's summary as JSON to this file.
+    #[arg(long)]
+    summary_json: Option<PathBuf>,
+}
+
+struct Bar(indicatif::ProgressBar);
+
+impl Progress for Bar {
+    fn advance(&self, frames: u64, _log_time: u64) {
+        self.0.set_position(frames);
+    }
+}
+
+fn progress_bar(total: Option<u64>) -> indicatif::ProgressBar {
+    let bar = match total {
+        Some(n) => indicatif::ProgressBar::new(n).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} frames {per_sec} ETA {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        ),
+        None => indicatif::ProgressBar::new_spinner().with_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} {spinner} {pos} frames {per_sec}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+        ),
+    };
+    bar.set_draw_target(indicatif::ProgressDrawTarget::stderr_with_hz(10));
+    bar
+}
+
+fn summary_line(report: &Report, input: &str, seconds: f64) -> String {
+    let mut line = format!(
+        "harl: {input}: labelled {} of {} frames ({} unsafe) in {seconds:.2} s ({:.0} frames/s)",
+        report.labelled,
+        report.frames,
+        report.unsafe_frames,
+        report.frames as f64 / seconds.max(1e-9),
+    );
+    for (reason, n) in &report.skipped {
+        line.push_str(&format!("; skipped {n}: {reason}"));
+    }
+    if report.undecodable > 0 {
+        line.push_str(&format!(
+            "; {} undecodable messages skipped",
+            report.undecodable
+        ));
+    }
+    line
+}
+
+fn label(args: LabelArgs) -> Result<(), Error> {
+    let config = match &args.config {
+        Some(path) => Config::from_file(path)?,
+        None => Config::default(),
+    };
+    if args.threads == Some(0) {
+        return Err(Error::Usage("--threads must be at least 1".into()));
+    }
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
+    let started = Instant::now();
+    let input = harl::files::open_input(&args.input)?;
+    let total = input
+        .summary
+        .as_ref()
+        .and_then(|s| s.count_on(&config.topics.camera));
+    let show_bar = !args.quiet && std::io::stderr().is_terminal();
+    let bar = show_bar.then(|| progress_bar(total));
+    let progress: Arc<dyn Progress> = match &bar {
+        Some(b) => Arc::new(Bar(b.clone())),
+        None => Arc::new(Quiet),
+    };
+    let write_options = harl::bench::write_options(&config, threads);
+    let name = input.name.clone();
+    let options = LabelOptions {
+        config,
+        sidecar: args.sidecar,
+        recover: args.recover,
+        input_name: name.clone(),
+        summary: None,
+        segmenter: None,
+        metadata: Default::default(),
+        write_options,
+    };
+    let result = harl::files::label_paths(input, &args.output, options, progress);
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let report = result?;
+    let seconds = started.elapsed().as_secs_f64();
+    if let Some(stopped) = &report.stopped_early {
+        eprintln!("harl: warning: {stopped}");
+    }
+    if !args.quiet {
+        eprintln!("{}", summary_line(&report, &name, seconds));
+    }
+    if let Some(path) = &args.summary_json {
+        let json = harl::bench::report_json(&report, seconds);
+        std::fs::write(path, json).map_err(|e| Error::Write {
+            file: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+    }
+    Ok(())
+}
+
+fn run(cli: Cli) -> Result<(), Error> {
+    match cli.command {
+        Command::Label(args) => label(args),
+        Command::Config => {
+            print!("{}", Config::default().to_toml());
+            Ok(())
+        }
+        Command::Inspect { file, json } => {
+            let info = harl::inspect::inspect(&file)?;
+            if json {
+                println!("{}", info.to_json());
+            } else {
+                print!("{}", info.to_table());
+            }
+            Ok(())
+        }
+        Command::Bench(args) => harl::bench::run(&args),
+        Command::Synth {
+            output,
+            frames,
+            seed,
+        } => harl::synth::write_file(&output, frames, seed),
+    }
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let level = match cli.verbose {
+        0 => tracing::Level::WARN,
+        1 => tracing::Level::INFO,
+        2 => tracing::Level::DEBUG,
+        _ => tracing::Level::TRACE,
+    };
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_max_level(level)
+        .with_target(false)
+        .without_time()
+        .init();
+    if let Err(e) = run(cli) {
+        eprintln!("harl: error: {e}");
+        std::process::exit(e.kind().exit_code());
+    }
+}

@@ -1,0 +1,221 @@
+//! Outside bytes to typed values. Each input channel gets a [`ChannelDecoder`] built from
+//! its topic's role and the schema the log embeds: `protobuf` messages are decoded
+//! dynamically from their FileDescriptorSet, `json` messages as JSON; scalar inputs are
+//! read by dotted field path, so any schema with such a field works.
+
+pub mod image;
+pub mod scalar;
+
+use std::sync::Arc;
+
+use crate::config::Config;
+use crate::map::ClassMap;
+
+pub use image::{CameraFrame, FrameImage};
+
+/// What a channel is to harl, by its topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Role {
+    /// Camera frames: one label per frame.
+    Camera,
+    /// Ground-truth semantic maps.
+    Semantic,
+    /// Camera intrinsics.
+    Calibration,
+    /// Ego speed.
+    Speed,
+    /// Longitudinal acceleration.
+    Acceleration,
+    /// Action taken.
+    Action,
+    /// Collision events.
+    Collision,
+    /// Measured pedestrian distance.
+    Distance,
+}
+
+impl Role {
+    /// The role of `topic` under `config`, if harl reads it.
+    pub fn of_topic(topic: &str, config: &Config) -> Option<Self> {
+        let t = &config.topics;
+        [
+            (&t.camera, Self::Camera),
+            (&t.semantic, Self::Semantic),
+            (&t.calibration, Self::Calibration),
+            (&t.speed, Self::Speed),
+            (&t.acceleration, Self::Acceleration),
+            (&t.action, Self::Action),
+            (&t.collision, Self::Collision),
+            (&t.distance, Self::Distance),
+        ]
+        .into_iter()
+        .find(|(name, _)| name.as_str() == topic)
+        .map(|(_, role)| role)
+    }
+
+    /// The field path of a scalar role.
+    fn field<'c>(&self, config: &'c Config) -> Option<&'c str> {
+        let f = &config.fields;
+        match self {
+            Self::Speed => Some(&f.speed),
+            Self::Acceleration => Some(&f.acceleration),
+            Self::Action => Some(&f.action),
+            Self::Collision => Some(&f.collision),
+            Self::Distance => Some(&f.distance),
+            _ => None,
+        }
+    }
+}
+
+/// A message that cannot be decoded, or a channel whose schema does not fit its role.
+#[derive(Debug, thiserror::Error)]
+#[error("{topic}{at}: expected {expected}, found {found}")]
+pub struct DecodeError {
+    /// The channel's topic.
+    pub topic: String,
+    /// ` message at log_time N ns`, or empty for a channel-level error.
+    pub at: String,
+    /// What harl expected.
+    pub expected: String,
+    /// What it found.
+    pub found: String,
+}
+
+impl DecodeError {
+    fn channel(topic: &str, expected: impl Into<String>, found: impl Into<String>) -> Self {
+        Self {
+            topic: topic.to_string(),
+            at: String::new(),
+            expected: expected.into(),
+            found: found.into(),
+        }
+    }
+
+    fn message(
+        topic: &str,
+        log_time: u64,
+        expected: impl Into<String>,
+        found: impl Into<String>,
+    ) -> Self {
+        Self {
+            topic: topic.to_string(),
+            at: format!(" message at log_time {log_time} ns"),
+            expected: expected.into(),
+            found: found.into(),
+        }
+    }
+}
+
+/// A decoded input message.
+#[derive(Debug, Clone)]
+pub enum Decoded {
+    /// A camera frame.
+    Frame(CameraFrame),
+    /// A semantic map, already brought to map size.
+    Map(ClassMap),
+    /// Vertical focal length and image height of a calibration.
+    Calibration {
+        /// fy = K[4], pixels.
+        fy: f64,
+        /// Image height the calibration is for.
+        height: u32,
+    },
+    /// A scalar sample (speed, acceleration, action, distance; collision as 0 or 1).
+    Scalar(f64),
+}
+
+/// The schema of a channel, as the log embeds it.
+#[derive(Debug, Clone)]
+pub struct Schema {
+    /// Schema name.
+    pub name: String,
+    /// Schema encoding.
+    pub encoding: String,
+    /// Schema data.
+    pub data: Arc<[u8]>,
+}
+
+enum Kind {
+    Image(image::ImageDecoder),
+    Calibration(scalar::ProtoFields),
+    Scalar(scalar::ScalarDecoder),
+}
+
+/// Decodes the messages of one channel.
+pub struct ChannelDecoder {
+    /// The channel's role.
+    pub role: Role,
+    topic: String,
+    kind: Kind,
+    map_size: usize,
+}
+
+impl ChannelDecoder {
+    /// A decoder for a channel of `role`; fails when the schema does not fit the role.
+    pub fn new(
+        role: Role,
+        topic: &str,
+        message_encoding: &str,
+        schema: Option<&Schema>,
+        config: &Config,
+    ) -> Result<Self, DecodeError> {
+        let kind = match role {
+            Role::Camera | Role::Semantic => {
+                let pool = scalar::protobuf_message(topic, message_encoding, schema, "an image")?;
+                Kind::Image(image::ImageDecoder::new(topic, pool)?)
+            }
+            Role::Calibration => {
+                let desc =
+                    scalar::protobuf_message(topic, message_encoding, schema, "a calibration")?;
+                Kind::Calibration(scalar::ProtoFields::new(topic, desc, &["K", "height"])?)
+            }
+            _ => {
+                let path = role.field(config).unwrap_or_default();
+                Kind::Scalar(scalar::ScalarDecoder::new(
+                    topic,
+                    message_encoding,
+                    schema,
+                    path,
+                )?)
+            }
+        };
+        Ok(Self {
+            role,
+            topic: topic.to_string(),
+            kind,
+            map_size: config.classes.map_size as usize,
+        })
+    }
+
+    /// Decodes one message logged at `log_time`.
+    pub fn decode(&self, log_time: u64, data: &[u8]) -> Result<Decoded, DecodeError> {
+        match &self.kind {
+            Kind::Image(d) => {
+                let image = d.decode(&self.topic, log_time, data)?;
+                if self.role == Role::Semantic {
+                    image::class_map(&self.topic, log_time, &image, self.map_size).map(Decoded::Map)
+                } else {
+                    Ok(Decoded::Frame(CameraFrame { log_time, image }))
+                }
+            }
+            Kind::Calibration(fields) => {
+                let msg = fields.decode(&self.topic, log_time, data)?;
+                let k = scalar::doubles(&msg, &fields.fields[0]);
+                let height = scalar::number(&msg, &fields.fields[1]).unwrap_or(0.0);
+                match k.get(4) {
+                    Some(&fy) if fy > 0.0 && height >= 1.0 => Ok(Decoded::Calibration {
+                        fy,
+                        height: height as u32,
+                    }),
+                    _ => Err(DecodeError::message(
+                        &self.topic,
+                        log_time,
+                        "a calibration with K[4] > 0 and height > 0",
+                        format!("K = {k:?}, height = {height}"),
+                    )),
+                }
+            }
+            Kind::Scalar(d) => d.decode(&self.topic, log_time, data).map(Decoded::Scalar),
+        }
+    }
+}

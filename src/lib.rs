@@ -1,0 +1,43 @@
+//! # harl: Human-Aligned Reward Labelling
+//!
+//! harl turns unlabelled driving recordings (MCAP logs) into offline-RL training data
+//! for autonomous emergency braking at occluded pedestrian crossings. For every camera
+//! frame it decides an adaptive safety flag from the frame's semantic map and writes a
+//! reward label back into the log.
+//!
+//! The stages, in the order data flows through them:
+//! - [`mcap_io`]: the streaming [`mcap_io::RecordReader`] and the copy-through
+//!   [`mcap_io::LogWriter`];
+//! - [`decode`]: images, semantic maps and scalars by field path, from the schemas the log
+//!   embeds;
+//! - [`align`]: the [`align::Aligner`] matching every channel to camera frames by log_time;
+//! - [`segment`]: the [`segment::Segmenter`] seam (ground truth, or a model);
+//! - [`risk`]: the [`risk::RiskTracker`] deciding c_t;
+//! - [`distance`] and [`reward`]: pure functions of METHOD.md sections 4 and 5;
+//! - [`pipeline`]: the tokio stages joined by bounded channels, over byte streams;
+//! - [`files`]: paths, `-`, and atomic output files.
+//!
+//! Configuration is data ([`config::Config`]); errors carry the file, the record or
+//! topic, and what was expected ([`Error`]).
+
+#![deny(missing_docs)]
+
+pub mod align;
+pub mod bench;
+pub mod config;
+pub mod decode;
+pub mod distance;
+pub mod error;
+pub mod files;
+pub mod inspect;
+pub mod map;
+pub mod mcap_io;
+pub mod pipeline;
+pub mod proto;
+pub mod reward;
+pub mod risk;
+pub mod segment;
+pub mod synth;
+
+pub use config::Config;
+pub use error::{Error, ErrorKind};

@@ -1,0 +1,671 @@
+//! The labelling pipeline: stages joined by bounded channels on a tokio runtime.
+//!
+//! ```text
+//! read ──records──────────────────────────────────────────────▶ write
+//!   └──channels, messages──▶ decode ─▶ align ─▶ segment ─▶ risk ──labels──┘
+//! ```
+//!
+//! Every stage runs on the runtime's blocking pool (CPU work never runs on an async
+//! worker) and hands batches to the next through a bounded channel, so a slow stage
+//! holds the reader back instead of filling memory. Frames stay in log-time order from
+//! the aligner on, as the risk tracker needs. The pipeline takes a byte stream in and a
+//! byte sink out; files, temp files and renames live in [`crate::files`].
+
+use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::io::{Read, Seek, Write};
+use std::sync::Arc;
+
+use prost::Message as _;
+use tokio::sync::mpsc::{Receiver, Sender, channel};
+
+use crate::align::{AlignedFrame, Aligner, Event};
+use crate::config::Config;
+use crate::decode::{ChannelDecoder, DecodeError, Role, Schema};
+use crate::error::Error;
+use crate::map::ClassMap;
+use crate::mcap_io::summary::Summary;
+use crate::mcap_io::writer::{ChannelSpec, OutputChannel};
+use crate::mcap_io::{Item, LogWriter, RecordReader};
+use crate::proto::harl::v1::RewardLabel;
+use crate::risk::RiskTracker;
+use crate::segment::{NoMap, Segmenter};
+use crate::{distance, reward};
+
+/// Items per batch handed between stages.
+const BATCH: usize = 128;
+/// Batches a channel holds before its sender waits.
+const DEPTH: usize = 4;
+
+/// Told about progress as frames are labelled.
+pub trait Progress: Send + Sync {
+    /// `frames` frames done so far, the latest at `log_time` ns.
+    fn advance(&self, frames: u64, log_time: u64);
+}
+
+/// A progress sink that ignores everything.
+#[derive(Debug, Default)]
+pub struct Quiet;
+
+impl Progress for Quiet {
+    fn advance(&self, _: u64, _: u64) {}
+}
+
+/// Everything a labelling run needs besides its input and output.
+pub struct LabelOptions {
+    /// The configuration (validated).
+    pub config: Config,
+    /// Write only harl's channels.
+    pub sidecar: bool,
+    /// Label what is readable of a truncated or corrupt log instead of failing.
+    pub recover: bool,
+    /// The input's name, for messages and the metadata record.
+    pub input_name: String,
+    /// The input's summary section, when it could be read up front.
+    pub summary: Option<Summary>,
+    /// The source of semantic maps; `None`: the log's own (ground truth).
+    pub segmenter: Option<Box<dyn Segmenter>>,
+    /// Extra key-value pairs for the `harl` metadata record (for example a model's sha256).
+    pub metadata: BTreeMap<String, String>,
+    /// mcap write options (compression, chunk size, seeking).
+    pub write_options: mcap::WriteOptions,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Report {
+    /// Camera frames seen.
+    pub frames: u64,
+    /// Frames labelled.
+    pub labelled: u64,
+    /// Labelled frames with c_t = 1.
+    pub unsafe_frames: u64,
+    /// Frames not labelled, by reason.
+    pub skipped: BTreeMap<String, u64>,
+    /// Input messages copied to the output.
+    pub copied_messages: u64,
+    /// Messages skipped as undecodable (only with `recover`).
+    pub undecodable: u64,
+    /// Where reading stopped early (only with `recover`).
+    pub stopped_early: Option<String>,
+    /// Smallest, largest and summed reward.
+    pub reward_min: f64,
+    /// Largest reward.
+    pub reward_max: f64,
+    /// Sum of rewards.
+    pub reward_sum: f64,
+}
+
+impl Report {
+    fn skip(&mut self, reason: &str) {
+        *self.skipped.entry(reason.to_string()).or_insert(0) += 1;
+    }
+}
+
+enum ToDecode {
+    Channel {
+        id: u16,
+        role: Role,
+        topic: String,
+        encoding: String,
+        schema: Option<Schema>,
+    },
+    Message {
+        channel: u16,
+        log_time: u64,
+        data: Arc<[u8]>,
+    },
+}
+
+enum ToWrite {
+    Copy(Item),
+    Label { log_time: u64, bytes: Vec<u8> },
+    Metadata(BTreeMap<String, String>),
+}
+
+struct Segmented {
+    frame: AlignedFrame,
+    map: Result<ClassMap, NoMap>,
+}
+
+/// A batching sender: collects items and sends full batches, waiting when the channel
+/// is full. `false` from `push` or `flush` means the receiver is gone.
+struct Batcher<T> {
+    tx: Sender<Vec<T>>,
+    buf: Vec<T>,
+}
+
+impl<T> Batcher<T> {
+    fn new(tx: Sender<Vec<T>>) -> Self {
+        Self {
+            tx,
+            buf: Vec::with_capacity(BATCH),
+        }
+    }
+
+    fn push(&mut self, item: T) -> bool {
+        self.buf.push(item);
+        self.buf.len() < BATCH || self.flush()
+    }
+
+    fn flush(&mut self) -> bool {
+        if self.buf.is_empty() {
+            return true;
+        }
+        let batch = std::mem::replace(&mut self.buf, Vec::with_capacity(BATCH));
+        self.tx.blocking_send(batch).is_ok()
+    }
+}
+
+/// What the reader saw.
+#[derive(Default)]
+struct ReadOutcome {
+    roles: BTreeSet<Role>,
+    copied: u64,
+    stopped_early: Option<String>,
+}
+
+fn read_stage<R: Read>(
+    input: R,
+    config: &Config,
+    file: &str,
+    sidecar: bool,
+    recover: bool,
+    mut to_write: Batcher<ToWrite>,
+    mut to_decode: Batcher<ToDecode>,
+) -> Result<ReadOutcome, Error> {
+    let mut reader = RecordReader::new(input);
+    let mut schemas: HashMap<u16, Schema> = HashMap::new();
+    let mut roles: HashMap<u16, Role> = HashMap::new();
+    let mut out = ReadOutcome::default();
+    loop {
+        let item = match reader.next_item() {
+            Ok(Some(item)) => item,
+            Ok(None) => break,
+            Err(source) if recover => {
+                let message =
+                    format!("{file}: stopped reading: {source}; labelled what came before");
+                tracing::warn!("{message}");
+                out.stopped_early = Some(message);
+                break;
+            }
+            Err(source) => {
+                return Err(Error::Read {
+                    file: file.to_string(),
+                    source,
+                });
+            }
+        };
+        let sent = match &item {
+            Item::Schema {
+                id,
+                name,
+                encoding,
+                data,
+            } => {
+                schemas.insert(
+                    *id,
+                    Schema {
+                        name: name.clone(),
+                        encoding: encoding.clone(),
+                        data: data.clone(),
+                    },
+                );
+                true
+            }
+            Item::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+                ..
+            } => match Role::of_topic(topic, config) {
+                Some(role) if roles.get(id) != Some(&role) => {
+                    roles.insert(*id, role);
+                    out.roles.insert(role);
+                    to_decode.push(ToDecode::Channel {
+                        id: *id,
+                        role,
+                        topic: topic.clone(),
+                        encoding: message_encoding.clone(),
+                        schema: schemas.get(schema_id).cloned(),
+                    })
+                }
+                _ => true,
+            },
+            Item::Message { header, data } => {
+                out.copied += 1;
+                if roles.contains_key(&header.channel_id) {
+                    to_decode.push(ToDecode::Message {
+                        channel: header.channel_id,
+                        log_time: header.log_time,
+                        data: data.clone(),
+                    })
+                } else {
+                    true
+                }
+            }
+            _ => true,
+        };
+        let copied = sidecar || to_write.push(ToWrite::Copy(item));
+        if !sent || !copied {
+            return Ok(out);
+        }
+    }
+    to_decode.flush();
+    to_write.flush();
+    if sidecar {
+        out.copied = 0;
+    }
+    Ok(out)
+}
+
+fn decode_stage(
+    config: &Config,
+    file: &str,
+    recover: bool,
+    mut rx: Receiver<Vec<ToDecode>>,
+    mut to_align: Batcher<Event>,
+) -> Result<u64, Error> {
+    let mut decoders: HashMap<u16, ChannelDecoder> = HashMap::new();
+    let mut undecodable = 0;
+    let fail = |source: DecodeError| Error::Decode {
+        file: file.to_string(),
+        source,
+    };
+    while let Some(batch) = rx.blocking_recv() {
+        for item in batch {
+            match item {
+                ToDecode::Channel {
+                    id,
+                    role,
+                    topic,
+                    encoding,
+                    schema,
+                } => {
+                    let decoder =
+                        ChannelDecoder::new(role, &topic, &encoding, schema.as_ref(), config)
+                            .map_err(fail)?;
+                    decoders.insert(id, decoder);
+                }
+                ToDecode::Message {
+                    channel,
+                    log_time,
+                    data,
+                } => {
+                    let Some(decoder) = decoders.get(&channel) else {
+                        continue;
+                    };
+                    match decoder.decode(log_time, &data) {
+                        Ok(value) => {
+                            let event = Event {
+                                log_time,
+                                role: decoder.role,
+                                value,
+                            };
+                            if !to_align.push(event) {
+                                return Ok(undecodable);
+                            }
+                        }
+                        Err(e) if recover => {
+                            tracing::warn!("{file}: skipping: {e}");
+                            undecodable += 1;
+                        }
+                        Err(e) => return Err(fail(e)),
+                    }
+                }
+            }
+        }
+    }
+    to_align.flush();
+    Ok(undecodable)
+}
+
+fn align_stage(
+    config: &Config,
+    mut rx: Receiver<Vec<Event>>,
+    tx: Sender<Vec<AlignedFrame>>,
+) -> u64 {
+    let mut aligner = Aligner::new(config);
+    let mut out = Vec::new();
+    while let Some(batch) = rx.blocking_recv() {
+        for event in batch {
+            aligner.push(event, &mut out);
+        }
+        if !out.is_empty() && tx.blocking_send(std::mem::take(&mut out)).is_err() {
+            return aligner.stats().late_frames;
+        }
+    }
+    aligner.finish(&mut out);
+    if !out.is_empty() {
+        let _ = tx.blocking_send(out);
+    }
+    aligner.stats().late_frames
+}
+
+fn segment_stage(
+    segmenter: &mut dyn Segmenter,
+    mut rx: Receiver<Vec<AlignedFrame>>,
+    tx: Sender<Vec<Segmented>>,
+) -> Result<(), Error> {
+    while let Some(batch) = rx.blocking_recv() {
+        let mut out = Vec::with_capacity(batch.len());
+        for mut frame in batch {
+            let map = segmenter.segment(&mut frame)?;
+            out.push(Segmented { frame, map });
+        }
+        if tx.blocking_send(out).is_err() {
+            break;
+        }
+    }
+    Ok(())
+}
+
+fn risk_stage(
+    config: &Config,
+    progress: &dyn Progress,
+    mut rx: Receiver<Vec<Segmented>>,
+    mut to_write: Batcher<ToWrite>,
+) -> Report {
+    let mut tracker = RiskTracker::new(config);
+    let mut report = Report {
+        reward_min: f64::INFINITY,
+        reward_max: f64::NEG_INFINITY,
+        ..Report::default()
+    };
+    let unseen = config.distance.unseen_hazard_distance_m.metres();
+    while let Some(batch) = rx.blocking_recv() {
+        for Segmented { frame, map } in batch {
+            report.frames += 1;
+            let t = frame.frame.log_time;
+            progress.advance(report.frames, t);
+            let map = match map {
+                Ok(map) => map,
+                Err(no) => {
+                    report.skip(no.reason());
+                    continue;
+                }
+            };
+            // The tracker sees every frame with a map, labelled or not.
+            let risk = tracker.update(&map);
+            let (Some(speed), Some(acceleration)) = (frame.speed, frame.acceleration) else {
+                report.skip(if frame.speed.is_none() {
+                    "no speed sample within max_sample_gap_s"
+                } else {
+                    "no acceleration sample within max_sample_gap_s"
+                });
+                continue;
+            };
+            let estimate = distance::estimate(
+                &risk.blobs,
+                config.distance.pedestrian_height_m,
+                frame.focal_px,
+            );
+            let d = distance::frame_distance(estimate, frame.distance, frame.collided);
+            let terms = reward::reward(
+                &reward::Inputs {
+                    speed,
+                    acceleration,
+                    dt: frame.dt,
+                    unsafe_: risk.unsafe_,
+                    distance: d,
+                    unseen_hazard_distance: unseen,
+                },
+                &config.reward,
+            );
+            let label = RewardLabel {
+                timestamp: Some(crate::proto::timestamp(t)),
+                reward: terms.total,
+                safety: terms.safety,
+                efficiency: terms.efficiency,
+                smoothness: terms.smoothness,
+                r#unsafe: risk.unsafe_,
+                risk_probability: risk.probability,
+                risk_total: risk.total,
+                risk_pedestrian: risk.pedestrian,
+                risk_crossing: risk.crossing,
+                risk_history: risk.history,
+                speed_mps: speed,
+                acceleration_mps2: acceleration,
+                dt_s: frame.dt,
+                pedestrian_distance_m: d,
+                action: frame.action,
+            };
+            report.labelled += 1;
+            report.unsafe_frames += u64::from(risk.unsafe_);
+            report.reward_min = report.reward_min.min(terms.total);
+            report.reward_max = report.reward_max.max(terms.total);
+            report.reward_sum += terms.total;
+            if !to_write.push(ToWrite::Label {
+                log_time: t,
+                bytes: label.encode_to_vec(),
+            }) {
+                return report;
+            }
+        }
+    }
+    let mut metadata = BTreeMap::new();
+    metadata.insert("labelled_frames".to_string(), report.labelled.to_string());
+    metadata.insert(
+        "unsafe_frames".to_string(),
+        report.unsafe_frames.to_string(),
+    );
+    to_write.push(ToWrite::Metadata(metadata));
+    to_write.flush();
+    report
+}
+
+fn write_stage<W: Write + Seek>(
+    mut rx: Receiver<Vec<ToWrite>>,
+    mut writer: LogWriter<W>,
+    mut metadata: BTreeMap<String, String>,
+    file: &str,
+) -> Result<W, Error> {
+    let fail = |e: mcap::McapError| Error::Write {
+        file: file.to_string(),
+        message: e.to_string(),
+    };
+    while let Some(batch) = rx.blocking_recv() {
+        for msg in batch {
+            match msg {
+                ToWrite::Copy(item) => writer.copy(&item).map_err(fail)?,
+                ToWrite::Label { log_time, bytes } => {
+                    writer
+                        .write(OutputChannel::Reward, log_time, &bytes)
+                        .map_err(fail)?;
+                }
+                ToWrite::Metadata(extra) => metadata.extend(extra),
+            }
+        }
+    }
+    writer
+        .finish(mcap::records::Metadata {
+            name: "harl".to_string(),
+            metadata,
+        })
+        .map_err(fail)
+}
+
+/// Checks up front, from the input's summary, that the channels a run needs exist.
+pub fn check_channels(
+    summary: &Summary,
+    config: &Config,
+    file: &str,
+    ground_truth: bool,
+) -> Result<(), Error> {
+    let t = &config.topics;
+    let mut needed = vec![
+        (&t.camera, "camera frames"),
+        (&t.speed, "ego speed"),
+        (&t.acceleration, "acceleration"),
+    ];
+    if ground_truth {
+        needed.push((&t.semantic, "semantic maps"));
+    }
+    for (topic, what) in needed {
+        if !summary.has_topic(topic) {
+            return Err(missing(file, topic, what, ground_truth));
+        }
+    }
+    Ok(())
+}
+
+fn missing(file: &str, topic: &str, what: &'static str, ground_truth: bool) -> Error {
+    Error::MissingChannel {
+        file: file.to_string(),
+        topic: topic.to_string(),
+        what,
+        hint: if ground_truth && what == "semantic maps" {
+            "; give --model to segment the camera frames"
+        } else {
+            "; set its topic under [topics] in --config"
+        },
+    }
+}
+
+/// Labels one log: reads `input`, writes the labelled log to `output`, and hands the
+/// output back with a report. On error the output holds garbage: the caller drops it.
+pub fn label<R, W>(
+    input: R,
+    output: W,
+    options: LabelOptions,
+    progress: Arc<dyn Progress>,
+) -> Result<(Report, W), Error>
+where
+    R: Read + Send + 'static,
+    W: Write + Seek + Send + 'static,
+{
+    let LabelOptions {
+        config,
+        sidecar,
+        recover,
+        input_name,
+        summary,
+        segmenter,
+        metadata: extra_metadata,
+        write_options,
+    } = options;
+    let ground_truth = segmenter.is_none();
+    if let Some(summary) = &summary {
+        check_channels(summary, &config, &input_name, ground_truth)?;
+    }
+    let mut segmenter: Box<dyn Segmenter> =
+        segmenter.unwrap_or_else(|| Box::new(crate::segment::ground_truth::GroundTruth));
+
+    let mut metadata = BTreeMap::new();
+    metadata.insert("version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    metadata.insert("config_sha256".to_string(), config.sha256());
+    metadata.insert("input".to_string(), input_name.clone());
+    metadata.insert(
+        "semantic_source".to_string(),
+        if ground_truth { "log" } else { "model" }.to_string(),
+    );
+    metadata.extend(extra_metadata);
+
+    let specs = vec![(
+        OutputChannel::Reward,
+        ChannelSpec {
+            topic: config.topics.reward.clone(),
+            schema_name: "harl.v1.RewardLabel",
+            schema: crate::proto::REWARD_LABEL_FDS,
+        },
+    )];
+    let writer = LogWriter::new(output, write_options, sidecar, specs);
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .thread_name("harl-stage")
+        .build()
+        .map_err(|e| Error::Usage(format!("cannot start the runtime: {e}")))?;
+
+    let config = Arc::new(config);
+    let (write_tx, write_rx) = channel::<Vec<ToWrite>>(DEPTH);
+    let (decode_tx, decode_rx) = channel::<Vec<ToDecode>>(DEPTH);
+    let (align_tx, align_rx) = channel::<Vec<Event>>(DEPTH);
+    let (segment_tx, segment_rx) = channel::<Vec<AlignedFrame>>(DEPTH);
+    let (risk_tx, risk_rx) = channel::<Vec<Segmented>>(DEPTH);
+
+    let results = runtime.block_on(async move {
+        let file = input_name.clone();
+        let c = config.clone();
+        let reader_write = Batcher::new(write_tx.clone());
+        let read = tokio::task::spawn_blocking(move || {
+            read_stage(
+                input,
+                &c,
+                &file,
+                sidecar,
+                recover,
+                reader_write,
+                Batcher::new(decode_tx),
+            )
+        });
+        let (c, file) = (config.clone(), input_name.clone());
+        let decode = tokio::task::spawn_blocking(move || {
+            decode_stage(&c, &file, recover, decode_rx, Batcher::new(align_tx))
+        });
+        let c = config.clone();
+        let align = tokio::task::spawn_blocking(move || align_stage(&c, align_rx, segment_tx));
+        let segment = tokio::task::spawn_blocking(move || {
+            segment_stage(segmenter.as_mut(), segment_rx, risk_tx)
+        });
+        let c = config.clone();
+        let risk_write = Batcher::new(write_tx);
+        let risk = tokio::task::spawn_blocking(move || {
+            risk_stage(&c, progress.as_ref(), risk_rx, risk_write)
+        });
+        let file = input_name.clone();
+        let write =
+            tokio::task::spawn_blocking(move || write_stage(write_rx, writer, metadata, &file));
+        (
+            read.await,
+            decode.await,
+            align.await,
+            segment.await,
+            risk.await,
+            write.await,
+            config,
+            input_name,
+        )
+    });
+    let (read, decode, align, segment, risk, write, config, input_name) = results;
+    let panicked =
+        |stage: &str| Error::Usage(format!("internal error: the {stage} stage panicked"));
+    // The earliest stage's error is the cause; later stages only saw their input end.
+    let read = read.map_err(|_| panicked("read"))??;
+    let undecodable = decode.map_err(|_| panicked("decode"))??;
+    let late_frames = align.map_err(|_| panicked("align"))?;
+    segment.map_err(|_| panicked("segment"))??;
+    let mut report = risk.map_err(|_| panicked("risk"))?;
+    let output = write.map_err(|_| panicked("write"))??;
+
+    if read.stopped_early.is_none() {
+        let t = &config.topics;
+        for (role, topic, what) in [
+            (Role::Camera, &t.camera, "camera frames"),
+            (Role::Speed, &t.speed, "ego speed"),
+            (Role::Acceleration, &t.acceleration, "acceleration"),
+        ] {
+            if !read.roles.contains(&role) {
+                return Err(missing(&input_name, topic, what, ground_truth));
+            }
+        }
+        if ground_truth && !read.roles.contains(&Role::Semantic) {
+            return Err(missing(&input_name, &t.semantic, "semantic maps", true));
+        }
+    }
+    if late_frames > 0 {
+        report.frames += late_frames;
+        *report
+            .skipped
+            .entry("arrived later than reorder_window_s".to_string())
+            .or_insert(0) += late_frames;
+    }
+    report.copied_messages = read.copied;
+    report.undecodable = undecodable;
+    report.stopped_early = read.stopped_early;
+    if report.labelled == 0 {
+        report.reward_min = 0.0;
+        report.reward_max = 0.0;
+    }
+    Ok((report, output))
+}

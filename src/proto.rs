@@ -1,0 +1,37 @@
+//! Protobuf types compiled from `proto/` at build time, and the serialized
+//! FileDescriptorSets embedded as schemas in the logs harl writes.
+
+#![allow(missing_docs)]
+
+/// harl's output messages.
+pub mod harl {
+    /// Version 1 of the output schema.
+    pub mod v1 {
+        include!(concat!(env!("OUT_DIR"), "/harl.v1.rs"));
+    }
+}
+
+/// The Foxglove message schemas harl writes.
+pub mod foxglove {
+    include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
+}
+
+/// FileDescriptorSet of `harl.v1.RewardLabel` (with google/protobuf/timestamp.proto).
+pub const REWARD_LABEL_FDS: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/harl.v1.RewardLabel.fds"));
+/// FileDescriptorSet of `foxglove.RawImage`.
+pub const RAW_IMAGE_FDS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.RawImage.fds"));
+/// FileDescriptorSet of `foxglove.CompressedImage`.
+pub const COMPRESSED_IMAGE_FDS: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.CompressedImage.fds"));
+/// FileDescriptorSet of `foxglove.CameraCalibration`.
+pub const CAMERA_CALIBRATION_FDS: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.CameraCalibration.fds"));
+
+/// A google.protobuf.Timestamp from nanoseconds since the epoch.
+pub fn timestamp(ns: u64) -> prost_types::Timestamp {
+    prost_types::Timestamp {
+        seconds: (ns / 1_000_000_000) as i64,
+        nanos: (ns % 1_000_000_000) as i32,
+    }
+}

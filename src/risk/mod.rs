@@ -1,0 +1,13 @@
+//! The risk tracker (METHOD.md section 3): pedestrian blobs, the three risk factors and
+//! the memory bank, deciding the adaptive safety flag c_t frame by frame.
+//!
+//! [`blobs`] finds pedestrians and the surface they stand on, [`factors`] holds the pure
+//! rules, and [`tracker::RiskTracker`] is the small state machine that joins them.
+
+pub mod blobs;
+pub mod factors;
+pub mod tracker;
+
+pub use blobs::{Blob, ClassGroups};
+pub use factors::Assessment;
+pub use tracker::RiskTracker;

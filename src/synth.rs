@@ -1,0 +1,250 @@
+//! Synthetic logs with INTERFACE.md's default topics, for trying harl and for the
+//! benchmark: 10 Hz png camera frames with mono8 ground-truth maps of a road scene
+//! (sidewalks, a zebra crossing, a parked van, a pedestrian walking out), 50 Hz speed and
+//! 100 Hz acceleration as JSON, 10 Hz actions, and one calibration. Deterministic for a
+//! seed. The scenario simulator (`harl simulate`) renders real geometry; this only has to
+//! look like a log.
+
+use std::io::{BufWriter, Seek, Write};
+use std::path::Path;
+
+use prost::Message as _;
+
+use crate::error::Error;
+use crate::proto::{self, foxglove};
+
+const SIZE: usize = 224;
+const FRAME_NS: u64 = 100_000_000;
+const START_NS: u64 = 1_700_000_000_000_000_000;
+/// Frames in one pass of the scene (20 s).
+const EPISODE: u64 = 200;
+
+/// A small deterministic generator (64-bit LCG, upper bits).
+struct Lcg(u64);
+
+impl Lcg {
+    fn next(&mut self) -> f64 {
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+fn fill(map: &mut [u8], x0: usize, y0: usize, w: usize, h: usize, class: u8) {
+    for y in y0.min(SIZE)..(y0 + h).min(SIZE) {
+        map[y * SIZE + x0.min(SIZE)..y * SIZE + (x0 + w).min(SIZE)].fill(class);
+    }
+}
+
+/// The semantic map of frame `i` of the scene; `shift` varies the pedestrian's path.
+pub fn scene(i: u64, shift: usize) -> Vec<u8> {
+    let mut map = vec![11u8; SIZE * SIZE]; // sky
+    fill(&mut map, 0, 70, SIZE, 40, 3); // buildings
+    fill(&mut map, 0, 110, SIZE, 114, 1); // road
+    fill(&mut map, 0, 110, 50, 114, 2); // left sidewalk
+    fill(&mut map, 174, 110, 50, 114, 2); // right sidewalk
+    for y in (120..SIZE).step_by(12) {
+        fill(&mut map, 110, y, 4, 6, 24); // centre line
+    }
+    let phase = i % EPISODE;
+    if (60..150).contains(&phase) {
+        fill(&mut map, 50, 150, 124, 8, 27); // zebra crossing
+    }
+    if (80..140).contains(&phase) {
+        fill(&mut map, 130, 95, 60, 60, 15); // parked van: 3600 px, over 5%
+    }
+    let grow = (phase % 40) as usize / 4;
+    match phase {
+        20..=59 => fill(&mut map, 190 + shift % 10, 120, 6, 18 + grow, 12), // on the sidewalk
+        100..=129 => fill(&mut map, 80 + shift % 20 + grow, 130, 7, 22 + grow, 12), // on the road
+        _ => {}
+    }
+    map
+}
+
+/// A grey camera image roughly matching a map: each class its own shade.
+fn grey(map: &[u8]) -> Vec<u8> {
+    map.iter()
+        .map(|&c| 40u8.wrapping_add(c.wrapping_mul(37)))
+        .collect()
+}
+
+fn png(pixels: &[u8]) -> Result<Vec<u8>, Error> {
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut out)
+        .write_image(
+            pixels,
+            SIZE as u32,
+            SIZE as u32,
+            image::ExtendedColorType::L8,
+        )
+        .map_err(|e| Error::Usage(format!("png encoding failed: {e}")))?;
+    Ok(out)
+}
+
+use image::ImageEncoder as _;
+
+/// Writes a synthetic log of `frames` camera frames to `out`.
+pub fn write_log<W: Write + Seek>(out: W, frames: u64, seed: u64) -> Result<W, Error> {
+    let fail = |e: mcap::McapError| Error::Write {
+        file: "synthetic log".into(),
+        message: e.to_string(),
+    };
+    let mut w = mcap::WriteOptions::new().create(out).map_err(fail)?;
+    let meta = Default::default();
+    let image_schema = w
+        .add_schema(
+            "foxglove.CompressedImage",
+            "protobuf",
+            proto::COMPRESSED_IMAGE_FDS,
+        )
+        .map_err(fail)?;
+    let raw_schema = w
+        .add_schema("foxglove.RawImage", "protobuf", proto::RAW_IMAGE_FDS)
+        .map_err(fail)?;
+    let calib_schema = w
+        .add_schema(
+            "foxglove.CameraCalibration",
+            "protobuf",
+            proto::CAMERA_CALIBRATION_FDS,
+        )
+        .map_err(fail)?;
+    let json_schema = |field: &str| {
+        format!(r#"{{"type":"object","properties":{{"{field}":{{"type":"number"}}}}}}"#)
+            .into_bytes()
+    };
+    let speed_schema = w
+        .add_schema("Speed", "jsonschema", &json_schema("speed_mps"))
+        .map_err(fail)?;
+    let imu_schema = br#"{"type":"object","properties":{"linear_acceleration":{"type":"object","properties":{"x":{"type":"number"}}}}}"#;
+    let imu_schema = w
+        .add_schema("Imu", "jsonschema", imu_schema)
+        .map_err(fail)?;
+    let control_schema = w
+        .add_schema("Control", "jsonschema", &json_schema("action"))
+        .map_err(fail)?;
+    let camera = w
+        .add_channel(image_schema, "/camera/image", "protobuf", &meta)
+        .map_err(fail)?;
+    let semantic = w
+        .add_channel(raw_schema, "/camera/semantic", "protobuf", &meta)
+        .map_err(fail)?;
+    let calibration = w
+        .add_channel(calib_schema, "/camera/calibration", "protobuf", &meta)
+        .map_err(fail)?;
+    let speed = w
+        .add_channel(speed_schema, "/vehicle/speed", "json", &meta)
+        .map_err(fail)?;
+    let imu = w
+        .add_channel(imu_schema, "/imu", "json", &meta)
+        .map_err(fail)?;
+    let control = w
+        .add_channel(control_schema, "/vehicle/control", "json", &meta)
+        .map_err(fail)?;
+
+    let mut rng = Lcg(seed ^ 0x9e37_79b9_7f4a_7c15);
+    let shift = (rng.next() * 1000.0) as usize;
+    // A few distinct camera images, cycled: encoding every frame would make generation,
+    // not labelling, the slow part.
+    let pngs: Vec<Vec<u8>> = (0..8)
+        .map(|k| png(&grey(&scene(k * EPISODE / 8 + 5, shift))))
+        .collect::<Result<_, _>>()?;
+    let mut sequence = 0u32;
+    let mut put = |w: &mut mcap::Writer<W>, channel_id: u16, t: u64, data: &[u8]| {
+        sequence += 1;
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id,
+                sequence,
+                log_time: t,
+                publish_time: t,
+            },
+            data,
+        )
+    };
+    let calib = foxglove::CameraCalibration {
+        timestamp: Some(proto::timestamp(START_NS)),
+        frame_id: "camera".into(),
+        width: SIZE as u32,
+        height: SIZE as u32,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: vec![112.0, 0.0, 112.0, 0.0, 112.0, 112.0, 0.0, 0.0, 1.0],
+        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: vec![
+            112.0, 0.0, 112.0, 0.0, 0.0, 112.0, 112.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
+    };
+    put(&mut w, calibration, START_NS, &calib.encode_to_vec()).map_err(fail)?;
+    let speed_at = |t: f64| 8.0 + 2.0 * (t / 5.0).sin();
+    for i in 0..frames {
+        let t = START_NS + i * FRAME_NS;
+        let stamp = Some(proto::timestamp(t));
+        let image = foxglove::CompressedImage {
+            timestamp: stamp,
+            frame_id: "camera".into(),
+            data: pngs[(i as usize / 25) % pngs.len()].clone(),
+            format: "png".into(),
+        };
+        put(&mut w, camera, t, &image.encode_to_vec()).map_err(fail)?;
+        let map = foxglove::RawImage {
+            timestamp: stamp,
+            frame_id: "camera".into(),
+            width: SIZE as u32,
+            height: SIZE as u32,
+            encoding: "mono8".into(),
+            step: SIZE as u32,
+            data: scene(i, shift),
+        };
+        put(&mut w, semantic, t, &map.encode_to_vec()).map_err(fail)?;
+        let action = format!(r#"{{"action":{:.3}}}"#, (rng.next() - 0.5) * 0.4);
+        put(&mut w, control, t, action.as_bytes()).map_err(fail)?;
+        for k in 0..5u64 {
+            let ts = t + k * FRAME_NS / 5;
+            let v = speed_at(ts as f64 / 1e9 - START_NS as f64 / 1e9);
+            put(
+                &mut w,
+                speed,
+                ts,
+                format!(r#"{{"speed_mps":{v:.4}}}"#).as_bytes(),
+            )
+            .map_err(fail)?;
+        }
+        for k in 0..10u64 {
+            let ts = t + k * FRAME_NS / 10;
+            let s = ts as f64 / 1e9 - START_NS as f64 / 1e9;
+            let a = 0.4 * (s / 5.0).cos() + (rng.next() - 0.5) * 0.1;
+            let imu_msg = format!(r#"{{"linear_acceleration":{{"x":{a:.4},"y":0.0,"z":9.81}}}}"#);
+            put(&mut w, imu, ts, imu_msg.as_bytes()).map_err(fail)?;
+        }
+    }
+    w.finish().map_err(fail)?;
+    Ok(w.into_inner())
+}
+
+/// Writes a synthetic log to `path` (atomically).
+pub fn write_file(path: &Path, frames: u64, seed: u64) -> Result<(), Error> {
+    let (guard, file) = crate::files::AtomicFile::create(path)?;
+    let out = write_log(BufWriter::new(file), frames, seed)?;
+    let file = out.into_inner().map_err(|e| Error::Write {
+        file: path.display().to_string(),
+        message: e.error().to_string(),
+    })?;
+    guard.commit(file)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scene_phases_hold_the_classes_the_rules_need() {
+        let has = |m: &[u8], c: u8| m.iter().filter(|&&x| x == c).count();
+        assert_eq!(has(&scene(0, 0), 12), 0);
+        assert!(has(&scene(30, 0), 12) >= 12);
+        assert!(has(&scene(70, 0), 27) >= 50);
+        assert!(has(&scene(100, 0), 15) as f64 >= 0.05 * (SIZE * SIZE) as f64);
+    }
+}
