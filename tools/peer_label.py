@@ -11,20 +11,30 @@ absent.
 
 It follows METHOD.md with harl's documented interpretations, default configuration
 only, ground-truth semantic maps only (no UNet). Importable: `label_file(path)` returns
-the labels as dicts (tests/python/check_output.py compares harl's output with them).
+the labels as dicts (tests/python/check_output.py compares harl's output with them);
+`label_file(path, sink=f)` hands each label to f instead of keeping it.
 
 The log is streamed in log_time order; a camera frame is labelled once every message
 up to frame time + 0.5 s (the widest matching window) has been read, so memory holds
-about one second of messages, not the whole log.
+about one second of messages, not the whole log. The command line writes each label as
+it is made (or only counts it, without --out), so its memory does not grow with the log.
+
+Written as a competent numpy/scipy user would for speed: one decoder per channel
+(json.loads, mcap_protobuf's generated class), a semantic map decoded only when a frame
+uses it, class counts with np.count_nonzero, pedestrian blobs with scipy.ndimage.label +
+find_objects on the mask's bounding box only, and nothing per pixel in Python.
 """
 
 import argparse
 import bisect
+import contextlib
 import json
 import math
+import os
 import resource
 import struct
 import sys
+import tempfile
 import time
 import zlib
 from collections import deque
@@ -82,12 +92,13 @@ class JsonDecoderFactory(McapDecoderFactory):
     def decoder_for(self, message_encoding, schema):
         if message_encoding != "json":
             return None
-        return lambda data: json.loads(data)
+        return json.loads
 
 
-def field(obj, path):
-    """Reads a dotted field path from a decoded JSON dict or protobuf message."""
-    for name in path.split("."):
+def field(obj, names):
+    """Reads a field path (a dotted path split into names) from a decoded JSON dict or
+    protobuf message."""
+    for name in names:
         if isinstance(obj, dict):
             if name not in obj:
                 raise KeyError(name)
@@ -188,30 +199,47 @@ class Tracker:
         return MEDIUM if not m0 and any(self.bank[1:1 + HISTORY_LOOKBACK]) else NONE
 
 
+def class_mask(sem, classes):
+    """Boolean map of the pixels whose class is in `classes`."""
+    if len(classes) == 1:
+        return sem == classes[0]
+    return np.isin(sem, classes)
+
+
+def class_count(sem, classes):
+    """Number of pixels whose class is in `classes` (a few classes: one pass each)."""
+    return sum(np.count_nonzero(sem == c) for c in set(classes))
+
+
 def blobs(sem):
     """(top, lowest, on_road) of every pedestrian blob with >= MIN_BLOB_PIXELS pixels."""
-    labels, n = ndimage.label(np.isin(sem, PEDESTRIAN), structure=EIGHT_CONNECTED)
-    if n == 0:
+    mask = class_mask(sem, PEDESTRIAN)
+    rows = np.flatnonzero(mask.any(axis=1))
+    if len(rows) == 0:
         return []
+    cols = np.flatnonzero(mask.any(axis=0))
+    r0, c0 = int(rows[0]), int(cols[0])
+    # Blobs lie inside the mask's bounding box: label that crop only.
+    labels, n = ndimage.label(mask[r0:rows[-1] + 1, c0:cols[-1] + 1], structure=EIGHT_CONNECTED)
     sizes = np.bincount(labels.ravel())
     out = []
     for k, sl in enumerate(ndimage.find_objects(labels), start=1):
         if sizes[k] < MIN_BLOB_PIXELS:
             continue
-        top, lowest = sl[0].start, sl[0].stop - 1
+        top, lowest = r0 + sl[0].start, r0 + sl[0].stop - 1
         if lowest == MAP_SIZE - 1:
             on_road = True  # no band left: right in front of the car
         else:
-            band = sem[lowest + 1:lowest + 1 + SURFACE_PROBE_ROWS, sl[1]]
-            on_road = np.isin(band, ROAD_SURFACE).sum() > np.isin(band, SIDEWALK).sum()
+            band = sem[lowest + 1:lowest + 1 + SURFACE_PROBE_ROWS, c0 + sl[1].start:c0 + sl[1].stop]
+            on_road = class_count(band, ROAD_SURFACE) > class_count(band, SIDEWALK)
         out.append((top, lowest, bool(on_road)))
     return out
 
 
 def crossing_factor(sem):
-    if np.isin(sem, CROSSING).sum() < MIN_CROSSING_PIXELS:
+    if class_count(sem, CROSSING) < MIN_CROSSING_PIXELS:
         return NONE
-    occluded = np.isin(sem, VEHICLE).sum() >= OCCLUSION_FRACTION * sem.size
+    occluded = class_count(sem, VEHICLE) >= OCCLUSION_FRACTION * sem.size
     return MEDIUM if occluded else LOW
 
 
@@ -266,7 +294,7 @@ class Samples:
 
 # ---------------------------------------------------------------- labeller
 class Labeller:
-    def __init__(self):
+    def __init__(self, sink=None):
         self.tracker = Tracker()
         self.scalars = {role: Samples() for role in FIELDS}
         self.semantic = Samples()  # values: (schema name, decoder, raw bytes)
@@ -276,7 +304,9 @@ class Labeller:
         self.frames = 0
         self.skipped_no_map = 0
         self.skipped_no_sample = 0
+        self.labelled = 0
         self.labels = []
+        self.sink = self.labels.append if sink is None else sink
 
     def camera(self, t):
         self.frames += 1
@@ -353,7 +383,8 @@ class Labeller:
         efficiency = MU * v * (0.0 if unsafe else 1.0)
         smoothness = -XI * (a * dt) ** 2
         action = self.scalars["action"].nearest(t)
-        self.labels.append({
+        self.labelled += 1
+        self.sink({
             "log_time_ns": t,
             "timestamp": {"seconds": t // 1_000_000_000, "nanos": t % 1_000_000_000},
             "reward": safety + efficiency + smoothness,
@@ -374,53 +405,59 @@ class Labeller:
         })
 
 
-def label_file(path):
-    """Labels one log; returns (labels, stats). Raises PeerError on bad input."""
+def label_file(path, sink=None):
+    """Labels one log; returns (labels, stats). Raises PeerError on bad input. With
+    sink, each label is passed to sink(label) as it is made and labels is empty."""
     by_topic = {topic: role for role, topic in TOPICS.items()}
+    paths = {role: tuple(name.split(".")) for role, name in FIELDS.items()}
     factories = [ProtobufDecoderFactory(), JsonDecoderFactory()]
-    decoders = {}
-    lab = Labeller()
+    handlers = {}  # channel id -> (role, decoder, field path)
+    lab = Labeller(sink)
+    pending = lab.pending
     seen = set()
-    last_time = None
+    last_time = -1
     start = time.perf_counter()
     try:
         with open(path, "rb") as f:
             reader = make_reader(f)
             for schema, channel, message in reader.iter_messages(topics=list(TOPICS.values())):
                 t = message.log_time
-                if last_time is not None and t < last_time:
+                if t < last_time:
                     raise PeerError(f"{path}: reader returned messages out of log_time order")
                 last_time = t
-                lab.flush(t)
-                role = by_topic[channel.topic]
-                seen.add(role)
+                if pending and t > pending[0][0] + SAMPLE_WINDOW_NS:
+                    lab.flush(t)
+                handler = handlers.get(channel.id)
+                if handler is None:
+                    role = by_topic[channel.topic]
+                    seen.add(role)
+                    decoder = None
+                    if role != "camera":
+                        for fac in factories:
+                            decoder = fac.decoder_for(channel.message_encoding, schema)
+                            if decoder is not None:
+                                break
+                        if decoder is None:
+                            raise PeerError(f"{path}: {channel.topic}: no decoder for {channel.message_encoding}")
+                    handler = handlers[channel.id] = (role, decoder, paths.get(role))
+                role, decoder, names = handler
                 if role == "camera":
                     lab.camera(t)
-                    continue
-                decoder = decoders.get(channel.id)
-                if decoder is None:
-                    for fac in factories:
-                        decoder = fac.decoder_for(channel.message_encoding, schema)
-                        if decoder is not None:
-                            break
-                    if decoder is None:
-                        raise PeerError(f"{path}: {channel.topic}: no decoder for {channel.message_encoding}")
-                    decoders[channel.id] = decoder
-                if role == "semantic":  # decoded only if a frame uses it
+                elif role == "semantic":  # decoded only if a frame uses it
                     lab.semantic.add(t, (schema.name if schema else "", decoder, message.data))
-                    continue
-                try:
-                    msg = decoder(message.data)
-                    if role == "calibration":
-                        if msg.height > 0 and len(msg.K) == 9:
-                            lab.calibration.append((t, msg.K[4] * MAP_SIZE / msg.height))
-                        continue
-                    lab.scalars[role].add(t, field(msg, FIELDS[role]))
-                except PeerError:
-                    raise
-                except Exception as e:
-                    raise PeerError(f"{path}: {channel.topic} message at log_time {t}: cannot decode "
-                                    f"field {FIELDS.get(role, 'K')}: {type(e).__name__}: {e}") from e
+                else:
+                    try:
+                        msg = decoder(message.data)
+                        if role == "calibration":
+                            if msg.height > 0 and len(msg.K) == 9:
+                                lab.calibration.append((t, msg.K[4] * MAP_SIZE / msg.height))
+                            continue
+                        lab.scalars[role].add(t, field(msg, names))
+                    except PeerError:
+                        raise
+                    except Exception as e:
+                        raise PeerError(f"{path}: {channel.topic} message at log_time {t}: cannot decode "
+                                        f"field {FIELDS.get(role, 'K')}: {type(e).__name__}: {e}") from e
             for role in ("camera", "semantic", "speed", "accel"):
                 if role not in seen:
                     raise PeerError(f"{path}: no messages on {TOPICS[role]}")
@@ -437,7 +474,7 @@ def label_file(path):
         "seconds": seconds,
         "frames_per_s": lab.frames / seconds if seconds > 0 else None,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "labelled": len(lab.labels),
+        "labelled": lab.labelled,
         "skipped_no_map": lab.skipped_no_map,
         "skipped_no_sample": lab.skipped_no_sample,
     }
@@ -449,15 +486,25 @@ def main(argv=None):
     ap.add_argument("input", help="input MCAP log")
     ap.add_argument("--out", help="write one JSON label per labelled frame here")
     args = ap.parse_args(argv)
-    try:
-        labels, stats = label_file(args.input)
-    except PeerError as e:
-        print(f"peer_label: {e}", file=sys.stderr)
-        return 3
+    # Each label is written (or, without --out, only counted) as it is made; the file
+    # takes its name only once the whole log is labelled.
+    out = None
     if args.out:
-        with open(args.out, "w") as f:
-            for lab in labels:
-                f.write(json.dumps(lab) + "\n")
+        out = tempfile.NamedTemporaryFile("w", dir=os.path.dirname(os.path.abspath(args.out)),
+                                          prefix=".peer_label.", suffix=".tmp", delete=False)
+    try:
+        with out if out else contextlib.nullcontext():
+            sink = (lambda lab: out.write(json.dumps(lab) + "\n")) if out else (lambda lab: None)
+            _, stats = label_file(args.input, sink=sink)
+    except BaseException as e:
+        if out:
+            os.unlink(out.name)
+        if isinstance(e, PeerError):
+            print(f"peer_label: {e}", file=sys.stderr)
+            return 3
+        raise
+    if out:
+        os.replace(out.name, args.out)
     print(json.dumps(stats))
     return 0
 

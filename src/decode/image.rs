@@ -2,15 +2,69 @@
 //! recognised by their fields so that look-alike schemas work too; semantic maps from a
 //! mono8 RawImage or a grey png, one class id per pixel.
 
-use prost::bytes::Bytes;
-use prost_reflect::{DynamicMessage, MessageDescriptor, Value};
+use std::sync::Arc;
+
+use prost_reflect::{Kind, MessageDescriptor};
 
 use super::DecodeError;
-use super::scalar::ProtoFields;
+use super::wire::{Fields, WireValue};
 use crate::map::ClassMap;
 
 /// Largest image side accepted.
 const MAX_SIDE: u32 = 16_384;
+
+/// A byte range of a shared message buffer: image data without a copy.
+#[derive(Clone, PartialEq, Eq)]
+pub struct SharedBytes {
+    buf: Arc<[u8]>,
+    start: usize,
+    end: usize,
+}
+
+impl SharedBytes {
+    /// The range of `buf` that `part` (a subslice of it) covers.
+    fn of(buf: &Arc<[u8]>, part: &[u8]) -> Self {
+        // `part` always lies inside `buf`; the clamps only keep a broken caller from
+        // turning into an out-of-bounds slice later.
+        let start = (part.as_ptr() as usize)
+            .saturating_sub(buf.as_ptr() as usize)
+            .min(buf.len());
+        Self {
+            buf: buf.clone(),
+            start,
+            end: (start + part.len()).min(buf.len()),
+        }
+    }
+
+    /// Bytes not backed by a message.
+    pub fn from_vec(v: Vec<u8>) -> Self {
+        let end = v.len();
+        Self {
+            buf: Arc::from(v),
+            start: 0,
+            end,
+        }
+    }
+}
+
+impl std::ops::Deref for SharedBytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        &self.buf[self.start..self.end]
+    }
+}
+
+impl std::fmt::Debug for SharedBytes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "<{} bytes>", self.end - self.start)
+    }
+}
+
+impl Default for SharedBytes {
+    fn default() -> Self {
+        Self::from_vec(Vec::new())
+    }
+}
 
 /// An image as the log holds it.
 #[derive(Debug, Clone, PartialEq)]
@@ -20,7 +74,7 @@ pub enum FrameImage {
         /// `png` or `jpeg`.
         format: String,
         /// The compressed image.
-        data: Bytes,
+        data: SharedBytes,
     },
     /// Uncompressed pixels, checked against the header.
     Raw {
@@ -33,7 +87,7 @@ pub enum FrameImage {
         /// Bytes per row.
         step: u32,
         /// At least `step * (height - 1) + width * channels` bytes.
-        data: Bytes,
+        data: SharedBytes,
     },
 }
 
@@ -46,38 +100,117 @@ pub struct CameraFrame {
     pub image: FrameImage,
 }
 
-/// Decodes image messages of one channel.
-pub enum ImageDecoder {
+/// Field numbers of an image message, from the log's schema.
+#[derive(Debug, Clone, Copy)]
+enum Layout {
     /// data + format.
-    Compressed(ProtoFields),
+    Compressed { data: u32, format: u32 },
     /// width, height, encoding, step, data.
-    Raw(ProtoFields),
+    Raw {
+        width: u32,
+        height: u32,
+        encoding: u32,
+        step: Option<u32>,
+        data: u32,
+    },
+}
+
+/// Decodes image messages of one channel, reading the wire format directly.
+#[derive(Debug, Clone)]
+pub struct ImageDecoder {
+    name: String,
+    layout: Layout,
+}
+
+fn number_of(
+    topic: &str,
+    desc: &MessageDescriptor,
+    name: &str,
+    want: fn(&Kind) -> bool,
+    what: &str,
+) -> Result<u32, DecodeError> {
+    let field = desc.get_field_by_name(name).ok_or_else(|| {
+        DecodeError::channel(
+            topic,
+            format!("a field `{name}` in `{}`", desc.full_name()),
+            "no such field",
+        )
+    })?;
+    if field.is_list() || !want(&field.kind()) {
+        return Err(DecodeError::channel(
+            topic,
+            format!("field `{name}` of `{}` to be {what}", desc.full_name()),
+            format!("{:?}", field.kind()),
+        ));
+    }
+    Ok(field.number())
+}
+
+fn is_bytes(k: &Kind) -> bool {
+    matches!(k, Kind::Bytes)
+}
+fn is_string(k: &Kind) -> bool {
+    matches!(k, Kind::String)
+}
+fn is_unsigned(k: &Kind) -> bool {
+    matches!(
+        k,
+        Kind::Uint32 | Kind::Fixed32 | Kind::Uint64 | Kind::Fixed64 | Kind::Int32 | Kind::Int64
+    )
 }
 
 impl ImageDecoder {
     /// Recognises the message type by its fields.
     pub fn new(topic: &str, desc: MessageDescriptor) -> Result<Self, DecodeError> {
         let has = |name: &str| desc.get_field_by_name(name).is_some();
-        if has("width") && has("height") && has("encoding") && has("data") {
-            let fields = ProtoFields::new(
-                topic,
-                desc,
-                &["width", "height", "encoding", "step", "data"],
-            )?;
-            Ok(Self::Raw(fields))
+        let layout = if has("width") && has("height") && has("encoding") && has("data") {
+            Layout::Raw {
+                width: number_of(topic, &desc, "width", is_unsigned, "an integer")?,
+                height: number_of(topic, &desc, "height", is_unsigned, "an integer")?,
+                encoding: number_of(topic, &desc, "encoding", is_string, "a string")?,
+                step: if has("step") {
+                    Some(number_of(topic, &desc, "step", is_unsigned, "an integer")?)
+                } else {
+                    None
+                },
+                data: number_of(topic, &desc, "data", is_bytes, "bytes")?,
+            }
         } else if has("format") && has("data") {
-            Ok(Self::Compressed(ProtoFields::new(
-                topic,
-                desc,
-                &["format", "data"],
-            )?))
+            Layout::Compressed {
+                data: number_of(topic, &desc, "data", is_bytes, "bytes")?,
+                format: number_of(topic, &desc, "format", is_string, "a string")?,
+            }
         } else {
-            Err(DecodeError::channel(
+            return Err(DecodeError::channel(
                 topic,
                 "foxglove.CompressedImage or foxglove.RawImage",
                 format!("`{}`", desc.full_name()),
-            ))
+            ));
+        };
+        Ok(Self {
+            name: desc.full_name().to_string(),
+            layout,
+        })
+    }
+
+    /// The last value of each wanted field (protobuf: the last one wins).
+    fn fields<'a, const N: usize>(
+        &self,
+        topic: &str,
+        log_time: u64,
+        data: &'a [u8],
+        numbers: [u32; N],
+    ) -> Result<[Option<WireValue<'a>>; N], DecodeError> {
+        let mut out = [None; N];
+        for field in Fields::new(data) {
+            let (number, value) = field.map_err(|e| {
+                DecodeError::message(topic, log_time, format!("a `{}`", self.name), e.to_string())
+            })?;
+            if let Some(i) = numbers.iter().position(|&n| n == number) {
+                out[i] = Some(value);
+            }
         }
+        Ok(out)
     }
 
     /// Decodes one image message and checks its size against its header.
@@ -85,12 +218,45 @@ impl ImageDecoder {
         &self,
         topic: &str,
         log_time: u64,
-        data: &[u8],
+        data: &Arc<[u8]>,
     ) -> Result<FrameImage, DecodeError> {
-        match self {
-            Self::Compressed(f) => {
-                let msg = f.decode(topic, log_time, data)?;
-                let format = string(&msg, &f.fields[0]).to_ascii_lowercase();
+        let text = |v: Option<WireValue<'_>>, field: &str| -> Result<String, DecodeError> {
+            match v {
+                None => Ok(String::new()),
+                Some(WireValue::Bytes(b)) => {
+                    std::str::from_utf8(b).map(str::to_string).map_err(|_| {
+                        DecodeError::message(
+                            topic,
+                            log_time,
+                            format!("`{field}` to be UTF-8"),
+                            "invalid UTF-8",
+                        )
+                    })
+                }
+                Some(_) => Err(DecodeError::message(
+                    topic,
+                    log_time,
+                    format!("`{field}` to be a string"),
+                    "another wire type",
+                )),
+            }
+        };
+        let blob = |v: Option<WireValue<'_>>| -> Result<SharedBytes, DecodeError> {
+            match v {
+                None => Ok(SharedBytes::default()),
+                Some(WireValue::Bytes(b)) => Ok(SharedBytes::of(data, b)),
+                Some(_) => Err(DecodeError::message(
+                    topic,
+                    log_time,
+                    "`data` to be bytes",
+                    "another wire type",
+                )),
+            }
+        };
+        match self.layout {
+            Layout::Compressed { data: d, format: f } => {
+                let [d, f] = self.fields(topic, log_time, data, [d, f])?;
+                let format = text(f, "format")?.to_ascii_lowercase();
                 let format = match format.trim_start_matches("image/") {
                     "png" => "png",
                     "jpeg" | "jpg" => "jpeg",
@@ -105,16 +271,30 @@ impl ImageDecoder {
                 };
                 Ok(FrameImage::Compressed {
                     format: format.to_string(),
-                    data: bytes(&msg, &f.fields[1]),
+                    data: blob(d)?,
                 })
             }
-            Self::Raw(f) => {
-                let msg = f.decode(topic, log_time, data)?;
-                let number =
-                    |i: usize| super::scalar::number(&msg, &f.fields[i]).unwrap_or(0.0) as u32;
-                let (width, height, step) = (number(0), number(1), number(3));
-                let encoding = string(&msg, &f.fields[2]);
-                let pixels = bytes(&msg, &f.fields[4]);
+            Layout::Raw {
+                width,
+                height,
+                encoding,
+                step,
+                data: d,
+            } => {
+                let [w, h, e, s, d] = self.fields(
+                    topic,
+                    log_time,
+                    data,
+                    [width, height, encoding, step.unwrap_or(0), d],
+                )?;
+                let int = |v: Option<WireValue<'_>>| {
+                    v.and_then(|v| v.as_u64())
+                        .unwrap_or(0)
+                        .min(u64::from(u32::MAX)) as u32
+                };
+                let (width, height, step) = (int(w), int(h), int(s));
+                let encoding = text(e, "encoding")?;
+                let pixels = blob(d)?;
                 let channels = match encoding.as_str() {
                     "mono8" | "8UC1" => 1,
                     "rgb8" | "bgr8" => 3,
@@ -157,20 +337,6 @@ impl ImageDecoder {
                 })
             }
         }
-    }
-}
-
-fn string(msg: &DynamicMessage, field: &prost_reflect::FieldDescriptor) -> String {
-    match msg.get_field(field).as_ref() {
-        Value::String(s) => s.clone(),
-        _ => String::new(),
-    }
-}
-
-fn bytes(msg: &DynamicMessage, field: &prost_reflect::FieldDescriptor) -> Bytes {
-    match msg.get_field(field).as_ref() {
-        Value::Bytes(b) => b.clone(),
-        _ => Bytes::new(),
     }
 }
 

@@ -5,6 +5,7 @@
 
 pub mod image;
 pub mod scalar;
+pub mod wire;
 
 use std::sync::Arc;
 
@@ -188,7 +189,7 @@ impl ChannelDecoder {
     }
 
     /// Decodes one message logged at `log_time`.
-    pub fn decode(&self, log_time: u64, data: &[u8]) -> Result<Decoded, DecodeError> {
+    pub fn decode(&self, log_time: u64, data: &Arc<[u8]>) -> Result<Decoded, DecodeError> {
         match &self.kind {
             Kind::Image(d) => {
                 let image = d.decode(&self.topic, log_time, data)?;

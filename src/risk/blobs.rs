@@ -15,6 +15,51 @@ const VEHICLE: u8 = 16;
 #[derive(Debug, Clone)]
 pub struct ClassGroups {
     bits: [u8; 256],
+    pedestrian: Vec<ClassRange>,
+    crossing: Vec<ClassRange>,
+    vehicle: Vec<ClassRange>,
+}
+
+/// A run of consecutive class ids, `first..=first + span`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct ClassRange {
+    first: u8,
+    span: u8,
+}
+
+/// The classes of a group as runs of consecutive ids (vehicles 14..=19 are one run).
+fn ranges(bits: &[u8; 256], bit: u8) -> Vec<ClassRange> {
+    let mut out: Vec<ClassRange> = Vec::new();
+    for c in 0..=255u8 {
+        if bits[usize::from(c)] & bit == 0 {
+            continue;
+        }
+        match out.last_mut() {
+            Some(r) if usize::from(r.first) + usize::from(r.span) + 1 == usize::from(c) => {
+                r.span += 1
+            }
+            _ => out.push(ClassRange { first: c, span: 0 }),
+        }
+    }
+    out
+}
+
+/// Pixels of `row` whose class lies in one of `ranges`. Written as a plain compare and
+/// sum over at most 255 bytes at a time so the compiler turns it into vector code.
+fn count_in(row: &[u8], ranges: &[ClassRange]) -> u32 {
+    ranges
+        .iter()
+        .map(|r| {
+            row.chunks(255)
+                .map(|c| {
+                    let n = c
+                        .iter()
+                        .fold(0u8, |n, &b| n + u8::from(b.wrapping_sub(r.first) <= r.span));
+                    u32::from(n)
+                })
+                .sum::<u32>()
+        })
+        .sum()
 }
 
 impl ClassGroups {
@@ -32,7 +77,12 @@ impl ClassGroups {
                 bits[usize::from(id)] |= bit;
             }
         }
-        Self { bits }
+        Self {
+            pedestrian: ranges(&bits, PEDESTRIAN),
+            crossing: ranges(&bits, CROSSING),
+            vehicle: ranges(&bits, VEHICLE),
+            bits,
+        }
     }
 
     fn of(&self, class: u8) -> u8 {
@@ -93,11 +143,16 @@ pub struct BlobFinder {
     seen: Vec<u32>,
     generation: u32,
     stack: Vec<u32>,
+    /// Rows holding pedestrian pixels in the current map.
+    rows: Vec<usize>,
 }
 
 impl BlobFinder {
     /// Scans `map`: counts crossing and vehicle pixels and finds pedestrian blobs of at
     /// least `min_pixels` pixels, probing `probe_rows` rows below each.
+    ///
+    /// Each row is counted with vectorised compares (a handful of class runs), noting
+    /// the rows that hold pedestrian pixels; components are grown only from those rows.
     pub fn scan(
         &mut self,
         map: &ClassMap,
@@ -111,21 +166,17 @@ impl BlobFinder {
             total_pixels: total as u32,
             ..Scene::default()
         };
-        let mut first_pedestrian = None;
-        for (i, &class) in map.data.iter().enumerate() {
-            let g = groups.of(class);
-            if g == 0 {
-                continue;
-            }
-            scene.crossing_pixels += u32::from(g & CROSSING != 0);
-            scene.vehicle_pixels += u32::from(g & VEHICLE != 0);
-            if g & PEDESTRIAN != 0 && first_pedestrian.is_none() {
-                first_pedestrian = Some(i);
+        self.rows.clear();
+        for (y, row) in map.data.chunks_exact(n).enumerate() {
+            scene.crossing_pixels += count_in(row, &groups.crossing);
+            scene.vehicle_pixels += count_in(row, &groups.vehicle);
+            if count_in(row, &groups.pedestrian) > 0 {
+                self.rows.push(y);
             }
         }
-        let Some(first) = first_pedestrian else {
+        if self.rows.is_empty() {
             return scene;
-        };
+        }
         if self.seen.len() != total {
             self.seen = vec![0; total];
             self.generation = 0;
@@ -136,16 +187,20 @@ impl BlobFinder {
             self.generation = 1;
         }
         let generation = self.generation;
-        for i in first..total {
-            if groups.of(map.data[i]) & PEDESTRIAN == 0 || self.seen[i] == generation {
-                continue;
-            }
-            let mut blob = self.flood(map, groups, i, generation);
-            if blob.pixels >= min_pixels {
-                probe_surface(&mut blob, map, groups, probe_rows);
-                scene.blobs.push(blob);
+        let rows = std::mem::take(&mut self.rows);
+        for &y in &rows {
+            for i in y * n..(y + 1) * n {
+                if groups.of(map.data[i]) & PEDESTRIAN == 0 || self.seen[i] == generation {
+                    continue;
+                }
+                let mut blob = self.flood(map, groups, i, generation);
+                if blob.pixels >= min_pixels {
+                    probe_surface(&mut blob, map, groups, probe_rows);
+                    scene.blobs.push(blob);
+                }
             }
         }
+        self.rows = rows;
         scene
     }
 

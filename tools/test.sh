@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# The project's whole test suite, as CI runs it on a fresh machine:
+#   1. Python packages for the fixture scripts, the peer and the decode check;
+#   2. the harl binary, then the public Python mcap reader decoding harl's output
+#      (full and sidecar) and comparing every label with the Python peer;
+#   3. cargo test: unit tests and the integration tests on the fixture logs.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+python3 -m pip install --quiet --disable-pip-version-check -r tools/requirements.txt
+
+cargo build --locked --bin harl
+harl=target/debug/harl
+out=$(mktemp -d)
+trap 'rm -rf "$out"' EXIT
+
+python3 -m unittest discover -s tests/python
+for log in crossing variants; do
+  "$harl" label "fixtures/$log.mcap" -o "$out/$log.mcap" --quiet
+  python3 tests/python/check_output.py "fixtures/$log.mcap" "$out/$log.mcap"
+  "$harl" label "fixtures/$log.mcap" -o "$out/$log.sidecar.mcap" --sidecar --quiet
+  python3 tests/python/check_output.py "fixtures/$log.mcap" "$out/$log.sidecar.mcap" --sidecar
+done
+
+cargo test --locked
