@@ -79,10 +79,10 @@ fn insert_sorted<T>(samples: &mut Samples<T>, t: u64, value: T) {
 pub fn interpolate(samples: &Samples<f64>, t: u64, gap: u64) -> Option<f64> {
     let after = samples.partition_point(|(s, _)| *s < t);
     let next = samples.get(after).filter(|(s, _)| s - t <= gap);
-    if let Some(&(s, v)) = next {
-        if s == t {
-            return Some(v);
-        }
+    if let Some(&(s, v)) = next
+        && s == t
+    {
+        return Some(v);
     }
     let prev = after
         .checked_sub(1)

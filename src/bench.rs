@@ -20,6 +20,7 @@ pub fn write_options(config: &Config, threads: usize) -> mcap::WriteOptions {
     mcap::WriteOptions::new()
         .compression(compression)
         .chunk_size(Some(config.output.chunk_size))
+        .compression_level(config.output.compression_level)
         .library(concat!("harl ", env!("CARGO_PKG_VERSION")))
         // One thread: compress inline; more: zstd's own workers.
         .compression_threads(if threads <= 1 { 0 } else { threads as u32 })

@@ -380,6 +380,8 @@ pub enum Compression {
 pub struct Output {
     /// Chunk compression.
     pub compression: Compression,
+    /// Compression level (zstd 1..=19; lz4 ignores it).
+    pub compression_level: u32,
     /// Target uncompressed chunk size in bytes.
     pub chunk_size: u64,
 }
@@ -388,6 +390,7 @@ impl Default for Output {
     fn default() -> Self {
         Self {
             compression: Compression::Zstd,
+            compression_level: 3,
             chunk_size: 1024 * 1024,
         }
     }
@@ -593,6 +596,13 @@ impl Config {
         non_negative("attention.w_ped", at.w_ped)?;
         non_negative("attention.w_cross", at.w_cross)?;
         non_negative("attention.w_veh", at.w_veh)?;
+        if !(1..=19).contains(&self.output.compression_level) {
+            return Err(invalid(
+                "output.compression_level",
+                "must be in 1..=19",
+                self.output.compression_level,
+            ));
+        }
         if !(1024..=(1 << 30)).contains(&self.output.chunk_size) {
             return Err(invalid(
                 "output.chunk_size",

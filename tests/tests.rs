@@ -2,6 +2,11 @@
 //! (written by `fixtures/make_fixtures.py` with the public Python `mcap` writer) and on
 //! logs harl generates itself.
 
+#![expect(
+    clippy::unwrap_used,
+    reason = "paths in tests are UTF-8; a panic is a test failure"
+)]
+
 mod util {
     use std::path::{Path, PathBuf};
     use std::process::{Command, Output, Stdio};

@@ -28,6 +28,8 @@ find_objects on the mask's bounding box only, and nothing per pixel in Python.
 import argparse
 import bisect
 import contextlib
+import heapq
+import io
 import json
 import math
 import os
@@ -41,8 +43,11 @@ from collections import deque
 
 import numpy as np
 from scipy import ndimage
+from mcap.data_stream import ReadDataStream
 from mcap.decoder import DecoderFactory as McapDecoderFactory
 from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk
 from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 
 # Defaults from METHOD.md / INTERFACE.md.
@@ -99,13 +104,46 @@ def field(obj, names):
     """Reads a field path (a dotted path split into names) from a decoded JSON dict or
     protobuf message."""
     for name in names:
-        if isinstance(obj, dict):
-            if name not in obj:
-                raise KeyError(name)
-            obj = obj[name]
-        else:
-            obj = getattr(obj, name)
+        obj = obj[name] if isinstance(obj, dict) else getattr(obj, name)
     return obj
+
+
+# ------------------------------------------------------------------ reading
+def iter_messages(f, topics):
+    """(schema, channel, message) of `topics` in log_time order, exactly as the public
+    reader's `make_reader(f).iter_messages(topics=topics)` yields them (ties in file
+    order), with the same lazy chunk-by-chunk reading (memory: the chunks whose time
+    ranges overlap). It merges with plain (log_time, chunk offset, index) tuples on a
+    heapq instead of the reader's queue, whose Python-level comparisons of wrapper
+    objects cost more than the rest of the reading."""
+    reader = make_reader(f)
+    summary = reader.get_summary()
+    if summary is None or len(summary.chunk_indexes) == 0:
+        yield from reader.iter_messages(topics=topics)  # unindexed: the reader's linear scan
+        return
+    channels, schemas = summary.channels, summary.schemas
+    heap = []
+    for ci in summary.chunk_indexes:  # chunks that may hold `topics`, as the reader picks them
+        if not ci.message_index_offsets or any(channels[c].topic in topics for c in ci.message_index_offsets):
+            heap.append((ci.message_start_time, ci.chunk_start_offset, -1, None))
+    heapq.heapify(heap)
+    wanted = {}  # channel id -> (schema, channel), or None for other topics
+    while heap:
+        t, offset, index, item = heapq.heappop(heap)
+        if index >= 0:
+            yield item
+            continue
+        f.seek(offset + 1 + 8, io.SEEK_SET)  # opcode, record length
+        for index, record in enumerate(breakup_chunk(Chunk.read(ReadDataStream(f)))):
+            if not isinstance(record, Message):
+                continue
+            sc = wanted.get(record.channel_id, False)
+            if sc is False:
+                ch = channels[record.channel_id]
+                sc = wanted[record.channel_id] = None if ch.topic not in topics else (
+                    None if ch.schema_id == 0 else schemas[ch.schema_id], ch)
+            if sc is not None:
+                heapq.heappush(heap, (record.log_time, offset, index, (sc[0], sc[1], record)))
 
 
 # ------------------------------------------------------------------ images
@@ -199,28 +237,48 @@ class Tracker:
         return MEDIUM if not m0 and any(self.bank[1:1 + HISTORY_LOOKBACK]) else NONE
 
 
-def class_mask(sem, classes):
-    """Boolean map of the pixels whose class is in `classes`."""
-    if len(classes) == 1:
-        return sem == classes[0]
-    return np.isin(sem, classes)
+def class_runs(classes):
+    """The distinct class ids as runs (first, last) of consecutive ids."""
+    runs = []
+    for c in sorted(set(classes)):
+        if runs and c == runs[-1][1] + 1:
+            runs[-1][1] = c
+        else:
+            runs.append([c, c])
+    return [tuple(r) for r in runs]
 
 
-def class_count(sem, classes):
-    """Number of pixels whose class is in `classes` (a few classes: one pass each)."""
-    return sum(np.count_nonzero(sem == c) for c in set(classes))
+def class_mask(sem, runs):
+    """Boolean map of the pixels whose class is in `runs` (from class_runs)."""
+    mask = None
+    for lo, hi in runs:
+        m = sem == lo if lo == hi else (sem >= lo) & (sem <= hi)
+        mask = m if mask is None else mask | m
+    return mask
+
+
+def class_count(sem, runs):
+    """Number of pixels whose class is in `runs` (from class_runs): one pass per run."""
+    return sum(np.count_nonzero(sem == lo if lo == hi else (sem >= lo) & (sem <= hi)) for lo, hi in runs)
+
+
+PEDESTRIAN_RUNS, CROSSING_RUNS, VEHICLE_RUNS = map(class_runs, (PEDESTRIAN, CROSSING, VEHICLE))
+# Per class: (is road surface) - (is sidewalk); summed over a band, road px - sidewalk px.
+ROAD_MINUS_SIDEWALK = np.isin(np.arange(256), ROAD_SURFACE).astype(np.int32) - np.isin(np.arange(256), SIDEWALK)
 
 
 def blobs(sem):
     """(top, lowest, on_road) of every pedestrian blob with >= MIN_BLOB_PIXELS pixels."""
-    mask = class_mask(sem, PEDESTRIAN)
-    rows = np.flatnonzero(mask.any(axis=1))
-    if len(rows) == 0:
+    mask = class_mask(sem, PEDESTRIAN_RUNS)
+    if not mask.any():
         return []
+    rows = np.flatnonzero(mask.any(axis=1))
+    r0 = int(rows[0])
+    mask = mask[r0:rows[-1] + 1]
     cols = np.flatnonzero(mask.any(axis=0))
-    r0, c0 = int(rows[0]), int(cols[0])
+    c0 = int(cols[0])
     # Blobs lie inside the mask's bounding box: label that crop only.
-    labels, n = ndimage.label(mask[r0:rows[-1] + 1, c0:cols[-1] + 1], structure=EIGHT_CONNECTED)
+    labels, n = ndimage.label(mask[:, c0:cols[-1] + 1], structure=EIGHT_CONNECTED)
     sizes = np.bincount(labels.ravel())
     out = []
     for k, sl in enumerate(ndimage.find_objects(labels), start=1):
@@ -231,15 +289,15 @@ def blobs(sem):
             on_road = True  # no band left: right in front of the car
         else:
             band = sem[lowest + 1:lowest + 1 + SURFACE_PROBE_ROWS, c0 + sl[1].start:c0 + sl[1].stop]
-            on_road = class_count(band, ROAD_SURFACE) > class_count(band, SIDEWALK)
+            on_road = ROAD_MINUS_SIDEWALK[band].sum() > 0  # more road surface than sidewalk px
         out.append((top, lowest, bool(on_road)))
     return out
 
 
 def crossing_factor(sem):
-    if class_count(sem, CROSSING) < MIN_CROSSING_PIXELS:
+    if class_count(sem, CROSSING_RUNS) < MIN_CROSSING_PIXELS:
         return NONE
-    occluded = class_count(sem, VEHICLE) >= OCCLUSION_FRACTION * sem.size
+    occluded = class_count(sem, VEHICLE_RUNS) >= OCCLUSION_FRACTION * sem.size
     return MEDIUM if occluded else LOW
 
 
@@ -411,7 +469,7 @@ def label_file(path, sink=None):
     by_topic = {topic: role for role, topic in TOPICS.items()}
     paths = {role: tuple(name.split(".")) for role, name in FIELDS.items()}
     factories = [ProtobufDecoderFactory(), JsonDecoderFactory()]
-    handlers = {}  # channel id -> (role, decoder, field path)
+    handlers = {}  # channel id -> (scalar Samples or None, role, decoder, field path)
     lab = Labeller(sink)
     pending = lab.pending
     seen = set()
@@ -419,8 +477,7 @@ def label_file(path, sink=None):
     start = time.perf_counter()
     try:
         with open(path, "rb") as f:
-            reader = make_reader(f)
-            for schema, channel, message in reader.iter_messages(topics=list(TOPICS.values())):
+            for schema, channel, message in iter_messages(f, list(TOPICS.values())):
                 t = message.log_time
                 if t < last_time:
                     raise PeerError(f"{path}: reader returned messages out of log_time order")
@@ -439,25 +496,28 @@ def label_file(path, sink=None):
                                 break
                         if decoder is None:
                             raise PeerError(f"{path}: {channel.topic}: no decoder for {channel.message_encoding}")
-                    handler = handlers[channel.id] = (role, decoder, paths.get(role))
-                role, decoder, names = handler
-                if role == "camera":
+                    handler = handlers[channel.id] = (lab.scalars.get(role), role, decoder, paths.get(role))
+                samples, role, decoder, names = handler
+                if samples is not None:
+                    try:
+                        value = field(decoder(message.data), names)
+                    except Exception as e:
+                        raise PeerError(f"{path}: {channel.topic} message at log_time {t}: cannot decode "
+                                        f"field {FIELDS[role]}: {type(e).__name__}: {e}") from e
+                    samples.t.append(t)
+                    samples.v.append(value)
+                elif role == "camera":
                     lab.camera(t)
                 elif role == "semantic":  # decoded only if a frame uses it
                     lab.semantic.add(t, (schema.name if schema else "", decoder, message.data))
-                else:
+                else:  # calibration
                     try:
                         msg = decoder(message.data)
-                        if role == "calibration":
-                            if msg.height > 0 and len(msg.K) == 9:
-                                lab.calibration.append((t, msg.K[4] * MAP_SIZE / msg.height))
-                            continue
-                        lab.scalars[role].add(t, field(msg, names))
-                    except PeerError:
-                        raise
+                        if msg.height > 0 and len(msg.K) == 9:
+                            lab.calibration.append((t, msg.K[4] * MAP_SIZE / msg.height))
                     except Exception as e:
                         raise PeerError(f"{path}: {channel.topic} message at log_time {t}: cannot decode "
-                                        f"field {FIELDS.get(role, 'K')}: {type(e).__name__}: {e}") from e
+                                        f"field K: {type(e).__name__}: {e}") from e
             for role in ("camera", "semantic", "speed", "accel"):
                 if role not in seen:
                     raise PeerError(f"{path}: no messages on {TOPICS[role]}")

@@ -67,15 +67,15 @@ impl<W: Write + Seek> LogWriter<W> {
     }
 
     fn open(&mut self, profile: &str) -> Result<&mut mcap::Writer<W>, McapError> {
-        if self.writer.is_none() {
-            if let Some((out, options)) = self.pending.take() {
-                let options = if self.sidecar {
-                    options
-                } else {
-                    options.profile(profile)
-                };
-                self.writer = Some(options.create(out)?);
-            }
+        if self.writer.is_none()
+            && let Some((out, options)) = self.pending.take()
+        {
+            let options = if self.sidecar {
+                options
+            } else {
+                options.profile(profile)
+            };
+            self.writer = Some(options.create(out)?);
         }
         self.writer
             .as_mut()
