@@ -19,10 +19,13 @@ up to frame time + 0.5 s (the widest matching window) has been read, so memory h
 about one second of messages, not the whole log. The command line writes each label as
 it is made (or only counts it, without --out), so its memory does not grow with the log.
 
-Written as a competent numpy/scipy user would for speed: one decoder per channel
-(json.loads, mcap_protobuf's generated class), a semantic map decoded only when a frame
-uses it, class counts with np.count_nonzero, pedestrian blobs with scipy.ndimage.label +
-find_objects on the mask's bounding box only, and nothing per pixel in Python.
+Written as a competent numpy/scipy user would for speed: messages in log_time order
+from the mcap package's own chunk reading merged on a heapq of plain tuples (see
+iter_messages), one decoder per channel (json.loads, mcap_protobuf's class generated
+from the schema), a semantic map decoded only when a frame uses it, class counts with
+np.count_nonzero, pedestrian blobs with scipy.ndimage.label + find_objects on the
+mask's bounding box only. Nothing runs per pixel in Python but the png Average and
+Paeth filters (sequential by nature; only png semantic maps use them).
 """
 
 import argparse
@@ -250,7 +253,7 @@ def class_runs(classes):
 
 def class_mask(sem, runs):
     """Boolean map of the pixels whose class is in `runs` (from class_runs)."""
-    mask = None
+    mask = np.zeros(sem.shape, bool) if not runs else None
     for lo, hi in runs:
         m = sem == lo if lo == hi else (sem >= lo) & (sem <= hi)
         mask = m if mask is None else mask | m

@@ -90,20 +90,26 @@ impl Progress for Bar {
     }
 }
 
+fn rate(state: &indicatif::ProgressState, w: &mut dyn std::fmt::Write) {
+    let _ = write!(w, "{:.0} frames/s", state.per_sec());
+}
+
 fn progress_bar(total: Option<u64>) -> indicatif::ProgressBar {
     let bar = match total {
         Some(n) => indicatif::ProgressBar::new(n).with_style(
             indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:30}] {pos}/{len} frames {per_sec} ETA {eta}",
+                "{elapsed_precise} [{bar:30}] {pos}/{len} frames, {rate}, ETA {eta}",
             )
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .with_key("rate", rate)
             .progress_chars("=> "),
         ),
         None => indicatif::ProgressBar::new_spinner().with_style(
             indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} {spinner} {pos} frames {per_sec}",
+                "{elapsed_precise} {spinner} {pos} frames, {rate}",
             )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner()),
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_spinner())
+            .with_key("rate", rate),
         ),
     };
     bar.set_draw_target(indicatif::ProgressDrawTarget::stderr_with_hz(10));

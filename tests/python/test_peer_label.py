@@ -3,10 +3,18 @@
     python3 -m unittest discover -s tests/python
 """
 
+import contextlib
+import glob
+import io
+import hashlib
+import json
 import math
 import os
 import sys
+import tempfile
 import unittest
+
+from mcap.reader import make_reader
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
@@ -108,6 +116,48 @@ class BadInputTest(unittest.TestCase):
             with self.subTest(name):
                 with self.assertRaises(PEER.PeerError):
                     PEER.label_file(os.path.join(REPO, "fixtures", "bad", name + ".mcap"))
+
+
+class ReadingTest(unittest.TestCase):
+    def test_same_messages_and_order_as_the_public_reader(self):
+        """The peer's own heap merge yields what make_reader(f).iter_messages yields (ties
+        in file order), and fails where it fails."""
+        def read(it):
+            try:
+                return [(c.topic, s.name if s else None, m.log_time, m.publish_time, m.sequence,
+                         hashlib.sha256(m.data).digest()) for s, c, m in it]
+            except Exception as e:
+                return type(e).__name__
+
+        def public(f, topics):
+            yield from make_reader(f).iter_messages(topics=topics)
+
+        logs = [os.path.join(REPO, "fixtures", n + ".mcap") for n in ("crossing", "variants")]
+        logs += sorted(glob.glob(os.path.join(REPO, "fixtures", "bad", "*.mcap")))
+        for path in logs:
+            for topics in (list(PEER.TOPICS.values()), ["/imu", "/camera/image"]):
+                with self.subTest(os.path.basename(path), topics=topics):
+                    with open(path, "rb") as f:
+                        want = read(public(f, topics))
+                    with open(path, "rb") as f:
+                        got = read(PEER.iter_messages(f, topics))
+                    self.assertEqual(got, want)
+                    if "bad" not in path:
+                        self.assertGreater(len(want), 100)
+
+    def test_command_line_out(self):
+        """--out streams the same labels label_file returns; no file on bad input."""
+        crossing = os.path.join(REPO, "fixtures", "crossing.mcap")
+        labels, _ = PEER.label_file(crossing)
+        with tempfile.TemporaryDirectory() as d, contextlib.redirect_stdout(io.StringIO()), \
+                contextlib.redirect_stderr(io.StringIO()):
+            out = os.path.join(d, "labels.jsonl")
+            self.assertEqual(PEER.main([crossing, "--out", out]), 0)
+            with open(out) as f:
+                self.assertEqual(f.read(), "".join(json.dumps(lab) + "\n" for lab in labels))
+            bad = os.path.join(d, "bad.jsonl")
+            self.assertEqual(PEER.main([os.path.join(REPO, "fixtures", "bad", "no_speed.mcap"), "--out", bad]), 3)
+            self.assertEqual(sorted(os.listdir(d)), ["labels.jsonl"])
 
 
 if __name__ == "__main__":
