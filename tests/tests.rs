@@ -661,3 +661,109 @@ mod bad_input {
         assert!(mcap::Summary::read(&bytes).expect("summary").is_some());
     }
 }
+
+mod backpressure {
+    use std::io::{Cursor, Read, Seek, SeekFrom, Write};
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::{Arc, Condvar, Mutex};
+    use std::time::Duration;
+
+    use harl::pipeline::{LabelOptions, Quiet, label};
+
+    /// Counts the bytes the pipeline has pulled from its input.
+    struct Counting {
+        inner: Cursor<Vec<u8>>,
+        read: Arc<AtomicU64>,
+    }
+
+    impl Read for Counting {
+        fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+            let n = self.inner.read(buf)?;
+            self.read.fetch_add(n as u64, Ordering::SeqCst);
+            Ok(n)
+        }
+    }
+
+    /// A sink that blocks every write until the gate opens.
+    struct Gated {
+        gate: Arc<(Mutex<bool>, Condvar)>,
+        position: u64,
+    }
+
+    impl Gated {
+        fn wait(&self) {
+            let (open, cv) = &*self.gate;
+            let mut open = open.lock().expect("lock");
+            while !*open {
+                open = cv.wait(open).expect("wait");
+            }
+        }
+    }
+
+    impl Write for Gated {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            self.wait();
+            self.position += buf.len() as u64;
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl Seek for Gated {
+        fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+            if let SeekFrom::Start(p) = pos {
+                self.position = p;
+            }
+            Ok(self.position)
+        }
+    }
+
+    #[test]
+    fn a_stalled_writer_holds_the_reader_back() {
+        let log = harl::synth::write_log(Cursor::new(Vec::new()), 3000, 7)
+            .expect("synthetic log")
+            .into_inner();
+        let total = log.len() as u64;
+        let read = Arc::new(AtomicU64::new(0));
+        let gate = Arc::new((Mutex::new(false), Condvar::new()));
+        let input = Counting {
+            inner: Cursor::new(log),
+            read: read.clone(),
+        };
+        let output = Gated {
+            gate: gate.clone(),
+            position: 0,
+        };
+        let config = harl::Config::default();
+        let options = LabelOptions {
+            write_options: harl::bench::write_options(&config, 1),
+            config,
+            sidecar: false,
+            recover: false,
+            input_name: "synthetic".into(),
+            summary: None,
+            segmenter: None,
+            metadata: Default::default(),
+        };
+        let run = std::thread::Builder::new()
+            .name("pipeline".into())
+            .spawn(move || label(input, output, options, Arc::new(Quiet)))
+            .expect("spawn");
+        std::thread::sleep(Duration::from_millis(700));
+        let while_stalled = read.load(Ordering::SeqCst);
+        assert!(
+            while_stalled * 4 < total,
+            "the reader ran ahead of a stalled writer: {while_stalled} of {total} bytes"
+        );
+        {
+            let (open, cv) = &*gate;
+            *open.lock().expect("lock") = true;
+            cv.notify_all();
+        }
+        let (report, _) = run.join().expect("join").expect("labelled");
+        assert_eq!(report.labelled, 3000);
+        assert_eq!(read.load(Ordering::SeqCst), total);
+    }
+}
