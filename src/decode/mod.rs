@@ -220,3 +220,168 @@ impl ChannelDecoder {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::proto::{self, foxglove};
+    use prost::Message as _;
+
+    fn schema(name: &str, data: &'static [u8]) -> Schema {
+        Schema {
+            name: name.into(),
+            encoding: "protobuf".into(),
+            data: Arc::from(data),
+        }
+    }
+
+    /// Deterministic pseudo-random bytes.
+    fn noise(seed: &mut u64, len: usize) -> Vec<u8> {
+        (0..len)
+            .map(|_| {
+                *seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                (*seed >> 56) as u8
+            })
+            .collect()
+    }
+
+    /// Valid messages, each bit-flipped and truncated everywhere, and random bytes:
+    /// every decoder answers Ok or Err, never panics.
+    #[test]
+    fn decoders_survive_damaged_and_random_messages() {
+        let config = Config::default();
+        let raw = foxglove::RawImage {
+            width: 8,
+            height: 4,
+            encoding: "mono8".into(),
+            step: 8,
+            data: vec![12; 32],
+            ..Default::default()
+        }
+        .encode_to_vec();
+        let mut png = Vec::new();
+        ::image::ImageEncoder::write_image(
+            ::image::codecs::png::PngEncoder::new(&mut png),
+            &[1u8; 64],
+            8,
+            8,
+            ::image::ExtendedColorType::L8,
+        )
+        .expect("png");
+        let compressed = foxglove::CompressedImage {
+            data: png,
+            format: "png".into(),
+            ..Default::default()
+        }
+        .encode_to_vec();
+        let calibration = foxglove::CameraCalibration {
+            height: 224,
+            k: vec![112.0, 0.0, 112.0, 0.0, 112.0, 112.0, 0.0, 0.0, 1.0],
+            ..Default::default()
+        }
+        .encode_to_vec();
+        let label = proto::harl::v1::RewardLabel {
+            speed_mps: 3.0,
+            ..Default::default()
+        }
+        .encode_to_vec();
+        let cases: Vec<(Role, &str, Option<Schema>, Vec<u8>)> = vec![
+            (
+                Role::Semantic,
+                "protobuf",
+                Some(schema("foxglove.RawImage", proto::RAW_IMAGE_FDS)),
+                raw.clone(),
+            ),
+            (
+                Role::Camera,
+                "protobuf",
+                Some(schema("foxglove.RawImage", proto::RAW_IMAGE_FDS)),
+                raw,
+            ),
+            (
+                Role::Semantic,
+                "protobuf",
+                Some(schema(
+                    "foxglove.CompressedImage",
+                    proto::COMPRESSED_IMAGE_FDS,
+                )),
+                compressed,
+            ),
+            (
+                Role::Calibration,
+                "protobuf",
+                Some(schema(
+                    "foxglove.CameraCalibration",
+                    proto::CAMERA_CALIBRATION_FDS,
+                )),
+                calibration,
+            ),
+            (
+                Role::Speed,
+                "protobuf",
+                Some(schema("harl.v1.RewardLabel", proto::REWARD_LABEL_FDS)),
+                label,
+            ),
+            (
+                Role::Acceleration,
+                "json",
+                None,
+                br#"{"linear_acceleration":{"x":1.5}}"#.to_vec(),
+            ),
+        ];
+        let mut seed = 7;
+        for (role, encoding, schema, valid) in cases {
+            let d = ChannelDecoder::new(role, "/t", encoding, schema.as_ref(), &config)
+                .expect("decoder");
+            assert!(
+                d.decode(0, &Arc::from(valid.as_slice())).is_ok(),
+                "{role:?} decodes its valid message"
+            );
+            for cut in 0..valid.len() {
+                let _ = d.decode(0, &Arc::from(&valid[..cut]));
+            }
+            for i in 0..valid.len() * 8 {
+                let mut bad = valid.clone();
+                bad[i / 8] ^= 1 << (i % 8);
+                let _ = d.decode(0, &Arc::from(bad.as_slice()));
+            }
+            for len in 0..300 {
+                let _ = d.decode(0, &Arc::from(noise(&mut seed, len % 97).as_slice()));
+            }
+        }
+    }
+
+    #[test]
+    fn schemas_that_do_not_fit_their_role_are_refused() {
+        let config = Config::default();
+        let label = schema("harl.v1.RewardLabel", proto::REWARD_LABEL_FDS);
+        let e = ChannelDecoder::new(
+            Role::Camera,
+            "/camera/image",
+            "protobuf",
+            Some(&label),
+            &config,
+        )
+        .err()
+        .expect("refused");
+        assert!(
+            e.to_string()
+                .contains("foxglove.CompressedImage or foxglove.RawImage"),
+            "{e}"
+        );
+        let e = ChannelDecoder::new(Role::Semantic, "/s", "json", None, &config)
+            .err()
+            .expect("refused");
+        assert!(e.to_string().contains("`json`"), "{e}");
+        let broken = Schema {
+            name: "x.Y".into(),
+            encoding: "protobuf".into(),
+            data: Arc::from(&b"\xff\x00"[..]),
+        };
+        assert!(
+            ChannelDecoder::new(Role::Speed, "/v", "protobuf", Some(&broken), &config).is_err()
+        );
+    }
+}
