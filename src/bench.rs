@@ -182,7 +182,7 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
         let log = args.dir.join(format!("synth-{frames}.mcap"));
         if !log.exists() {
             eprintln!("harl bench: generating {}", log.display());
-            crate::synth::write_file(&log, frames, 1)?;
+            crate::synth::write_file(&log, frames, 1, true)?;
         }
         let out = args.dir.join(format!("synth-{frames}.labelled.mcap"));
         let full = measure_harl(&log, &out, false, args.runs)?;

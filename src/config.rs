@@ -58,6 +58,8 @@ pub struct Config {
     pub reward: Reward,
     /// Spatial attention weights for the trainer (METHOD.md section 6).
     pub attention: Attention,
+    /// The segmentation model's input contract (used with `--model`).
+    pub model: Model,
     /// How the output log is written.
     pub output: Output,
 }
@@ -362,6 +364,32 @@ impl Default for Attention {
     }
 }
 
+/// The segmentation model's input: grey by luma weights, bilinear resize to
+/// `input_size`, x / 255, then (x - mean) / std. Its output has `classes.count` planes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Model {
+    /// Side of the square model input in pixels.
+    pub input_size: u32,
+    /// Mean subtracted after scaling to [0, 1].
+    pub mean: f64,
+    /// Standard deviation divided by after subtracting the mean.
+    pub std: f64,
+    /// Luma weights of red, green and blue (ITU-R BT.601 by default).
+    pub luma: [f64; 3],
+}
+
+impl Default for Model {
+    fn default() -> Self {
+        Self {
+            input_size: 224,
+            mean: 0.449,
+            std: 0.226,
+            luma: [0.299, 0.587, 0.114],
+        }
+    }
+}
+
 /// Chunk compression of the output log.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -596,6 +624,27 @@ impl Config {
         non_negative("attention.w_ped", at.w_ped)?;
         non_negative("attention.w_cross", at.w_cross)?;
         non_negative("attention.w_veh", at.w_veh)?;
+        let m = &self.model;
+        if !(8..=4096).contains(&m.input_size) {
+            return Err(invalid(
+                "model.input_size",
+                "must be in 8..=4096",
+                m.input_size,
+            ));
+        }
+        if !m.mean.is_finite() {
+            return Err(invalid("model.mean", "must be finite", m.mean));
+        }
+        positive("model.std", m.std)?;
+        if m.luma.iter().any(|w| !(0.0..=1.0).contains(w))
+            || (m.luma.iter().sum::<f64>() - 1.0).abs() > 1e-6
+        {
+            return Err(invalid(
+                "model.luma",
+                "must be three weights in [0, 1] summing to 1",
+                format!("{:?}", m.luma),
+            ));
+        }
         if !(1..=19).contains(&self.output.compression_level) {
             return Err(invalid(
                 "output.compression_level",

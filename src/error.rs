@@ -4,6 +4,7 @@
 use crate::config::ConfigError;
 use crate::decode::DecodeError;
 use crate::mcap_io::ReadError;
+use crate::segment::engine::ModelError;
 
 /// What kind of failure, for the exit status (INTERFACE.md).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,6 +77,9 @@ pub enum Error {
         /// How to proceed.
         hint: &'static str,
     },
+    /// The model does not fit the contract, or inference failed.
+    #[error(transparent)]
+    Model(#[from] ModelError),
     /// The output cannot be written.
     #[error("{file}: cannot write: {message}")]
     Write {
@@ -90,7 +94,7 @@ impl Error {
     /// The kind of failure.
     pub fn kind(&self) -> ErrorKind {
         match self {
-            Self::Config(_) | Self::Usage(_) => ErrorKind::Usage,
+            Self::Config(_) | Self::Usage(_) | Self::Model(_) => ErrorKind::Usage,
             Self::Open { .. }
             | Self::Read { .. }
             | Self::Decode { .. }

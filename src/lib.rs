@@ -11,7 +11,8 @@
 //! - [`decode`]: images, semantic maps and scalars by field path, from the schemas the log
 //!   embeds;
 //! - [`align`]: the [`align::Aligner`] matching every channel to camera frames by log_time;
-//! - [`segment`]: the [`segment::Segmenter`] seam (ground truth, or a model);
+//! - [`segment`]: where maps come from: the log's own, or the UNet through an
+//!   inference [`segment::engine::Engine`] (tract, or onnxruntime);
 //! - [`risk`]: the [`risk::RiskTracker`] deciding c_t;
 //! - [`distance`] and [`reward`]: pure functions of METHOD.md sections 4 and 5;
 //! - [`pipeline`]: the tokio stages joined by bounded channels, over byte streams;

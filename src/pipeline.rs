@@ -13,7 +13,8 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::io::{Read, Seek, Write};
-use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 
 use prost::Message as _;
 use tokio::sync::mpsc::{Receiver, Sender, channel};
@@ -28,7 +29,7 @@ use crate::mcap_io::writer::{ChannelSpec, OutputChannel};
 use crate::mcap_io::{Item, LogWriter, RecordReader};
 use crate::proto::harl::v1::RewardLabel;
 use crate::risk::RiskTracker;
-use crate::segment::{NoMap, Segmenter};
+use crate::segment::{ModelSource, NoMap, Source};
 use crate::{distance, reward};
 
 /// Items per batch handed between stages.
@@ -62,8 +63,10 @@ pub struct LabelOptions {
     pub input_name: String,
     /// The input's summary section, when it could be read up front.
     pub summary: Option<Summary>,
-    /// The source of semantic maps; `None`: the log's own (ground truth).
-    pub segmenter: Option<Box<dyn Segmenter>>,
+    /// Where semantic maps come from.
+    pub source: Source,
+    /// Also write the map of every labelled frame on `topics.semantic_out`.
+    pub write_semantic: bool,
     /// Extra key-value pairs for the `harl` metadata record (for example a model's sha256).
     pub metadata: BTreeMap<String, String>,
     /// mcap write options (compression, chunk size, seeking).
@@ -119,6 +122,7 @@ enum ToDecode {
 enum ToWrite {
     Copy(Item),
     Label { log_time: u64, bytes: Vec<u8> },
+    Semantic { log_time: u64, bytes: Vec<u8> },
     Metadata(BTreeMap<String, String>),
 }
 
@@ -164,12 +168,14 @@ struct ReadOutcome {
     stopped_early: Option<String>,
 }
 
+#[expect(clippy::too_many_arguments, reason = "one stage's wiring, called once")]
 fn read_stage<R: Read>(
     input: R,
     config: &Config,
     file: &str,
     sidecar: bool,
     recover: bool,
+    semantic_seen: &AtomicBool,
     mut to_write: Batcher<ToWrite>,
     mut to_decode: Batcher<ToDecode>,
 ) -> Result<ReadOutcome, Error> {
@@ -221,6 +227,9 @@ fn read_stage<R: Read>(
             } => match Role::of_topic(topic, config) {
                 Some(role) if roles.get(id) != Some(&role) => {
                     roles.insert(*id, role);
+                    if role == Role::Semantic {
+                        semantic_seen.store(true, Ordering::Release);
+                    }
                     out.roles.insert(role);
                     to_decode.push(ToDecode::Channel {
                         id: *id,
@@ -342,26 +351,136 @@ fn align_stage(
     aligner.stats().late_frames
 }
 
-fn segment_stage(
-    segmenter: &mut dyn Segmenter,
-    mut rx: Receiver<Vec<AlignedFrame>>,
-    tx: Sender<Vec<Segmented>>,
-) -> Result<(), Error> {
+fn ground_truth_stage(mut rx: Receiver<Vec<AlignedFrame>>, tx: Sender<Vec<Segmented>>) {
     while let Some(batch) = rx.blocking_recv() {
-        let mut out = Vec::with_capacity(batch.len());
-        for mut frame in batch {
-            let map = segmenter.segment(&mut frame)?;
-            out.push(Segmented { frame, map });
-        }
+        let out = batch
+            .into_iter()
+            .map(|mut frame| {
+                let map = crate::segment::ground_truth::map(&mut frame);
+                Segmented { frame, map }
+            })
+            .collect();
         if tx.blocking_send(out).is_err() {
             break;
         }
     }
-    Ok(())
+}
+
+/// Segments one frame on a worker: the log's map unless the model is preferred or the
+/// log has no semantic channel.
+fn model_frame(
+    session: &mut dyn crate::segment::engine::Session,
+    mut frame: AlignedFrame,
+    model: &ModelSource,
+    semantic_seen: &AtomicBool,
+    config: &Config,
+) -> Result<Segmented, Error> {
+    if !model.prefer && semantic_seen.load(Ordering::Acquire) {
+        let map = crate::segment::ground_truth::map(&mut frame);
+        return Ok(Segmented { frame, map });
+    }
+    let t = frame.frame.log_time;
+    match crate::segment::model::segment(session, &frame.frame.image, config) {
+        Ok(map) => Ok(Segmented {
+            frame,
+            map: Ok(map),
+        }),
+        Err(crate::segment::model::FrameError::Image(found)) => Err(Error::Decode {
+            file: String::new(),
+            source: DecodeError {
+                topic: config.topics.camera.clone(),
+                at: format!(" message at log_time {t} ns"),
+                expected: "a decodable camera image".into(),
+                found,
+            },
+        }),
+        Err(crate::segment::model::FrameError::Inference(message)) => {
+            Err(Error::Model(crate::segment::engine::ModelError {
+                file: model.file.clone(),
+                message: format!("inference failed on the frame at log_time {t} ns: {message}"),
+            }))
+        }
+    }
+}
+
+/// Runs the model on `workers` named threads, each with its own session, and hands the
+/// frames on in their original order. Queues are bounded (two frames a worker), so a
+/// slow model holds the reader back.
+fn model_stage(
+    model: &ModelSource,
+    semantic_seen: &AtomicBool,
+    config: &Config,
+    mut rx: Receiver<Vec<AlignedFrame>>,
+    tx: Sender<Vec<Segmented>>,
+) -> Result<(), Error> {
+    let workers = model.workers.max(1);
+    let sessions = (0..workers)
+        .map(|_| model.engine.session())
+        .collect::<Result<Vec<_>, _>>()?;
+    let (job_tx, job_rx) = std::sync::mpsc::sync_channel::<(u64, AlignedFrame)>(2 * workers);
+    let job_rx = Mutex::new(job_rx);
+    let (done_tx, done_rx) =
+        std::sync::mpsc::sync_channel::<(u64, Result<Segmented, Error>)>(2 * workers);
+    std::thread::scope(|scope| -> Result<(), Error> {
+        for (i, mut session) in sessions.into_iter().enumerate() {
+            let (job_rx, done_tx) = (&job_rx, done_tx.clone());
+            std::thread::Builder::new()
+                .name(format!("harl-infer-{i}"))
+                .spawn_scoped(scope, move || {
+                    loop {
+                        let job = match job_rx.lock() {
+                            Ok(rx) => rx.recv(),
+                            Err(_) => return,
+                        };
+                        let Ok((seq, frame)) = job else { return };
+                        let result =
+                            model_frame(session.as_mut(), frame, model, semantic_seen, config);
+                        if done_tx.send((seq, result)).is_err() {
+                            return;
+                        }
+                    }
+                })
+                .map_err(|e| Error::Usage(format!("cannot start an inference thread: {e}")))?;
+        }
+        drop(done_tx);
+        let collector = std::thread::Builder::new()
+            .name("harl-reorder".into())
+            .spawn_scoped(scope, move || -> Result<(), Error> {
+                let mut pending = BTreeMap::new();
+                let mut next = 0u64;
+                while let Ok((seq, result)) = done_rx.recv() {
+                    pending.insert(seq, result?);
+                    let mut out = Vec::new();
+                    while let Some(s) = pending.remove(&next) {
+                        out.push(s);
+                        next += 1;
+                    }
+                    if !out.is_empty() && tx.blocking_send(out).is_err() {
+                        break;
+                    }
+                }
+                Ok(())
+            })
+            .map_err(|e| Error::Usage(format!("cannot start the reorder thread: {e}")))?;
+        let mut seq = 0u64;
+        'frames: while let Some(batch) = rx.blocking_recv() {
+            for frame in batch {
+                if job_tx.send((seq, frame)).is_err() {
+                    break 'frames;
+                }
+                seq += 1;
+            }
+        }
+        drop(job_tx);
+        collector
+            .join()
+            .map_err(|_| Error::Usage("internal error: the reorder thread panicked".into()))?
+    })
 }
 
 fn risk_stage(
     config: &Config,
+    write_semantic: bool,
     progress: &dyn Progress,
     mut rx: Receiver<Vec<Segmented>>,
     mut to_write: Batcher<ToWrite>,
@@ -387,6 +506,12 @@ fn risk_stage(
             };
             // The tracker sees every frame with a map, labelled or not.
             let risk = tracker.update(&map);
+            if write_semantic {
+                let bytes = semantic_message(t, map).encode_to_vec();
+                if !to_write.push(ToWrite::Semantic { log_time: t, bytes }) {
+                    return report;
+                }
+            }
             let (Some(speed), Some(acceleration)) = (frame.speed, frame.acceleration) else {
                 report.skip(if frame.speed.is_none() {
                     "no speed sample within max_sample_gap_s"
@@ -454,6 +579,19 @@ fn risk_stage(
     report
 }
 
+/// A map as the foxglove.RawImage harl writes on `topics.semantic_out`.
+fn semantic_message(log_time: u64, map: ClassMap) -> crate::proto::foxglove::RawImage {
+    crate::proto::foxglove::RawImage {
+        timestamp: Some(crate::proto::timestamp(log_time)),
+        frame_id: "camera".into(),
+        width: map.size as u32,
+        height: map.size as u32,
+        encoding: "mono8".into(),
+        step: map.size as u32,
+        data: map.data,
+    }
+}
+
 fn write_stage<W: Write + Seek>(
     mut rx: Receiver<Vec<ToWrite>>,
     mut writer: LogWriter<W>,
@@ -471,6 +609,11 @@ fn write_stage<W: Write + Seek>(
                 ToWrite::Label { log_time, bytes } => {
                     writer
                         .write(OutputChannel::Reward, log_time, &bytes)
+                        .map_err(fail)?;
+                }
+                ToWrite::Semantic { log_time, bytes } => {
+                    writer
+                        .write(OutputChannel::Semantic, log_time, &bytes)
                         .map_err(fail)?;
                 }
                 ToWrite::Metadata(extra) => metadata.extend(extra),
@@ -540,28 +683,33 @@ where
         recover,
         input_name,
         summary,
-        segmenter,
+        source,
+        write_semantic,
         metadata: extra_metadata,
         write_options,
     } = options;
-    let ground_truth = segmenter.is_none();
+    let ground_truth = matches!(source, Source::GroundTruth);
     if let Some(summary) = &summary {
         check_channels(summary, &config, &input_name, ground_truth)?;
     }
-    let mut segmenter: Box<dyn Segmenter> =
-        segmenter.unwrap_or_else(|| Box::new(crate::segment::ground_truth::GroundTruth));
 
     let mut metadata = BTreeMap::new();
     metadata.insert("version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     metadata.insert("config_sha256".to_string(), config.sha256());
     metadata.insert("input".to_string(), input_name.clone());
-    metadata.insert(
-        "semantic_source".to_string(),
-        if ground_truth { "log" } else { "model" }.to_string(),
-    );
+    let semantic_source = match &source {
+        Source::GroundTruth => "log".to_string(),
+        Source::Model(m) => {
+            metadata.insert("model".to_string(), m.file.clone());
+            metadata.insert("model_sha256".to_string(), m.sha256.clone());
+            metadata.insert("engine".to_string(), m.engine.name().to_string());
+            if m.prefer { "model" } else { "log, else model" }.to_string()
+        }
+    };
+    metadata.insert("semantic_source".to_string(), semantic_source);
     metadata.extend(extra_metadata);
 
-    let specs = vec![(
+    let mut specs = vec![(
         OutputChannel::Reward,
         ChannelSpec {
             topic: config.topics.reward.clone(),
@@ -569,6 +717,17 @@ where
             schema: crate::proto::REWARD_LABEL_FDS,
         },
     )];
+    if write_semantic {
+        specs.push((
+            OutputChannel::Semantic,
+            ChannelSpec {
+                topic: config.topics.semantic_out.clone(),
+                schema_name: "foxglove.RawImage",
+                schema: crate::proto::RAW_IMAGE_FDS,
+            },
+        ));
+    }
+    let semantic_seen = Arc::new(AtomicBool::new(false));
     let writer = LogWriter::new(output, write_options, sidecar, specs);
 
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -588,6 +747,7 @@ where
         let file = input_name.clone();
         let c = config.clone();
         let reader_write = Batcher::new(write_tx.clone());
+        let seen = semantic_seen.clone();
         let read = tokio::task::spawn_blocking(move || {
             read_stage(
                 input,
@@ -595,6 +755,7 @@ where
                 &file,
                 sidecar,
                 recover,
+                &seen,
                 reader_write,
                 Batcher::new(decode_tx),
             )
@@ -605,13 +766,18 @@ where
         });
         let c = config.clone();
         let align = tokio::task::spawn_blocking(move || align_stage(&c, align_rx, segment_tx));
-        let segment = tokio::task::spawn_blocking(move || {
-            segment_stage(segmenter.as_mut(), segment_rx, risk_tx)
+        let c = config.clone();
+        let segment = tokio::task::spawn_blocking(move || match &source {
+            Source::GroundTruth => {
+                ground_truth_stage(segment_rx, risk_tx);
+                Ok(())
+            }
+            Source::Model(model) => model_stage(model, &semantic_seen, &c, segment_rx, risk_tx),
         });
         let c = config.clone();
         let risk_write = Batcher::new(write_tx);
         let risk = tokio::task::spawn_blocking(move || {
-            risk_stage(&c, progress.as_ref(), risk_rx, risk_write)
+            risk_stage(&c, write_semantic, progress.as_ref(), risk_rx, risk_write)
         });
         let file = input_name.clone();
         let write =

@@ -88,6 +88,17 @@ use image::ImageEncoder as _;
 
 /// Writes a synthetic log of `frames` camera frames to `out`.
 pub fn write_log<W: Write + Seek>(out: W, frames: u64, seed: u64) -> Result<W, Error> {
+    write_log_with(out, frames, seed, true)
+}
+
+/// Like [`write_log`]; without `semantic` the log has no semantic channel (as a fleet's
+/// recording, for `harl label --model`).
+pub fn write_log_with<W: Write + Seek>(
+    out: W,
+    frames: u64,
+    seed: u64,
+    semantic: bool,
+) -> Result<W, Error> {
     let fail = |e: mcap::McapError| Error::Write {
         file: "synthetic log".into(),
         message: e.to_string(),
@@ -128,9 +139,14 @@ pub fn write_log<W: Write + Seek>(out: W, frames: u64, seed: u64) -> Result<W, E
     let camera = w
         .add_channel(image_schema, "/camera/image", "protobuf", &meta)
         .map_err(fail)?;
-    let semantic = w
-        .add_channel(raw_schema, "/camera/semantic", "protobuf", &meta)
-        .map_err(fail)?;
+    let semantic_channel = if semantic {
+        Some(
+            w.add_channel(raw_schema, "/camera/semantic", "protobuf", &meta)
+                .map_err(fail)?,
+        )
+    } else {
+        None
+    };
     let calibration = w
         .add_channel(calib_schema, "/camera/calibration", "protobuf", &meta)
         .map_err(fail)?;
@@ -198,7 +214,9 @@ pub fn write_log<W: Write + Seek>(out: W, frames: u64, seed: u64) -> Result<W, E
             step: SIZE as u32,
             data: scene(i, shift),
         };
-        put(&mut w, semantic, t, &map.encode_to_vec()).map_err(fail)?;
+        if let Some(channel) = semantic_channel {
+            put(&mut w, channel, t, &map.encode_to_vec()).map_err(fail)?;
+        }
         let action = format!(r#"{{"action":{:.3}}}"#, (rng.next() - 0.5) * 0.4);
         put(&mut w, control, t, action.as_bytes()).map_err(fail)?;
         for k in 0..5u64 {
@@ -225,9 +243,9 @@ pub fn write_log<W: Write + Seek>(out: W, frames: u64, seed: u64) -> Result<W, E
 }
 
 /// Writes a synthetic log to `path` (atomically).
-pub fn write_file(path: &Path, frames: u64, seed: u64) -> Result<(), Error> {
+pub fn write_file(path: &Path, frames: u64, seed: u64, semantic: bool) -> Result<(), Error> {
     let (guard, file) = crate::files::AtomicFile::create(path)?;
-    let out = write_log(BufWriter::new(file), frames, seed)?;
+    let out = write_log_with(BufWriter::new(file), frames, seed, semantic)?;
     let file = out.into_inner().map_err(|e| Error::Write {
         file: path.display().to_string(),
         message: e.error().to_string(),

@@ -744,7 +744,8 @@ mod backpressure {
             recover: false,
             input_name: "synthetic".into(),
             summary: None,
-            segmenter: None,
+            source: harl::segment::Source::GroundTruth,
+            write_semantic: false,
             metadata: Default::default(),
         };
         let run = std::thread::Builder::new()

@@ -52,6 +52,9 @@ enum Command {
         /// Seed of the scene's variety.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Leave out the semantic channel (a log for `harl label --model`).
+        #[arg(long)]
+        no_semantic: bool,
     },
 }
 
@@ -74,6 +77,21 @@ struct LabelArgs {
     /// Threads for compression and inference (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
+    /// A ResNet18-UNet in ONNX: segments the camera frames of logs without semantic maps.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The inference engine for --model.
+    #[arg(long, value_enum, default_value = "tract")]
+    engine: harl::segment::engine::EngineKind,
+    /// The onnxruntime shared library (default: $ORT_DYLIB_PATH), for --engine onnxruntime.
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// Run the model even when the log has semantic maps.
+    #[arg(long, requires = "model")]
+    prefer_model: bool,
+    /// Also write each labelled frame's map on /harl/semantic (foxglove.RawImage mono8).
+    #[arg(long)]
+    write_semantic: bool,
     /// No progress bar and no summary line.
     #[arg(short, long)]
     quiet: bool,
@@ -160,6 +178,20 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         None => Arc::new(Quiet),
     };
     let write_options = harl::bench::write_options(&config, threads);
+    let source = match &args.model {
+        None => harl::segment::Source::GroundTruth,
+        Some(path) => {
+            let (engine, file) =
+                harl::segment::engine::load(args.engine, path, &config, args.ort_lib.as_deref())?;
+            harl::segment::Source::Model(harl::segment::ModelSource {
+                engine: Arc::from(engine),
+                workers: threads,
+                prefer: args.prefer_model,
+                sha256: file.sha256,
+                file: path.display().to_string(),
+            })
+        }
+    };
     let name = input.name.clone();
     let options = LabelOptions {
         config,
@@ -167,7 +199,8 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         recover: args.recover,
         input_name: name.clone(),
         summary: None,
-        segmenter: None,
+        source,
+        write_semantic: args.write_semantic,
         metadata: Default::default(),
         write_options,
     };
@@ -214,7 +247,8 @@ fn run(cli: Cli) -> Result<(), Error> {
             output,
             frames,
             seed,
-        } => harl::synth::write_file(&output, frames, seed),
+            no_semantic,
+        } => harl::synth::write_file(&output, frames, seed, !no_semantic),
     }
 }
 

@@ -1,11 +1,16 @@
-//! The segmentation seam: a [`Segmenter`] turns an aligned frame into its semantic map.
-//! [`ground_truth::GroundTruth`] uses the log's own map; model engines (the UNet through
-//! tract or onnxruntime) implement the same trait.
+//! Where each frame's semantic map comes from: the log's own map
+//! ([`ground_truth`]), or the ResNet18-UNet run by an inference [`engine::Engine`]
+//! (tract, or onnxruntime behind the `onnxruntime` feature) on the camera frame
+//! ([`model`], with [`preprocess`] for the input and the argmax).
 
+pub mod engine;
 pub mod ground_truth;
+pub mod model;
+pub mod onnxruntime;
+pub mod preprocess;
+pub mod tract;
 
-use crate::align::AlignedFrame;
-use crate::map::ClassMap;
+use std::sync::Arc;
 
 /// Why a frame has no map.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -23,11 +28,26 @@ impl NoMap {
     }
 }
 
-/// A model or ground-truth source of semantic maps.
-pub trait Segmenter: Send {
-    /// The map of one frame, or why there is none. Errors are fatal for the run.
-    fn segment(
-        &mut self,
-        frame: &mut AlignedFrame,
-    ) -> Result<Result<ClassMap, NoMap>, crate::Error>;
+/// A model to segment frames with.
+#[derive(Clone)]
+pub struct ModelSource {
+    /// The loaded, checked engine.
+    pub engine: Arc<dyn engine::Engine>,
+    /// Inference workers, each with its own session on its own thread.
+    pub workers: usize,
+    /// Run the model even when the log has semantic maps.
+    pub prefer: bool,
+    /// sha256 of the model file.
+    pub sha256: String,
+    /// The model file's name.
+    pub file: String,
+}
+
+/// Where maps come from.
+#[derive(Clone)]
+pub enum Source {
+    /// The log's own maps only.
+    GroundTruth,
+    /// The log's maps when it has a semantic channel (unless `prefer`), else the model.
+    Model(ModelSource),
 }

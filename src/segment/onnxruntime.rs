@@ -1,0 +1,182 @@
+//! The onnxruntime engine, behind the `onnxruntime` cargo feature: the `ort` crate with
+//! the shared library loaded at run time (for example the `libonnxruntime.so.1.32.0`
+//! that the onnxruntime wheel ships in its `capi/` folder), found through `--ort-lib` or
+//! the `ORT_DYLIB_PATH` environment variable.
+
+use std::path::Path;
+
+use super::engine::{Engine, ModelError};
+use crate::config::Config;
+
+/// Loads a model with onnxruntime.
+#[cfg(not(feature = "onnxruntime"))]
+pub fn load(
+    path: &Path,
+    _bytes: &[u8],
+    _config: &Config,
+    _library: Option<&Path>,
+) -> Result<Box<dyn Engine>, ModelError> {
+    Err(ModelError::new(
+        path,
+        "this harl was built without the onnxruntime engine: build with `--features onnxruntime`, or use --engine tract",
+    ))
+}
+
+#[cfg(feature = "onnxruntime")]
+pub use with_ort::load;
+
+#[cfg(feature = "onnxruntime")]
+mod with_ort {
+    use std::path::Path;
+    use std::sync::Mutex;
+
+    use super::super::engine::{Engine, ModelError, Session, expected_shapes};
+    use crate::config::Config;
+
+    /// Only one onnxruntime environment per process.
+    static INIT: Mutex<Option<String>> = Mutex::new(None);
+
+    fn init(library: Option<&Path>) -> Result<(), String> {
+        let mut done = INIT
+            .lock()
+            .map_err(|_| "onnxruntime initialisation panicked".to_string())?;
+        if done.is_some() {
+            return Ok(());
+        }
+        let lib = match library {
+            Some(p) => p.to_path_buf(),
+            None => std::env::var_os("ORT_DYLIB_PATH")
+                .map(std::path::PathBuf::from)
+                .ok_or("no onnxruntime library: give --ort-lib PATH or set ORT_DYLIB_PATH (for example the libonnxruntime.so.1.32.0 in the onnxruntime wheel's capi/ folder)")?,
+        };
+        if !lib.exists() {
+            return Err(format!(
+                "onnxruntime library {} does not exist",
+                lib.display()
+            ));
+        }
+        ort::init_from(&lib)
+            .map_err(|e| format!("cannot load {}: {e}", lib.display()))?
+            .with_name("harl")
+            .commit();
+        *done = Some(lib.display().to_string());
+        Ok(())
+    }
+
+    /// A model checked and held as bytes; each session builds its own onnxruntime session.
+    pub struct OrtEngine {
+        bytes: Vec<u8>,
+        input: [usize; 4],
+        input_name: String,
+    }
+
+    /// Loads and checks a model with onnxruntime.
+    pub fn load(
+        path: &Path,
+        bytes: &[u8],
+        config: &Config,
+        library: Option<&Path>,
+    ) -> Result<Box<dyn Engine>, ModelError> {
+        init(library).map_err(|m| ModelError::new(path, m))?;
+        let (input, classes) = expected_shapes(config);
+        let engine = OrtEngine {
+            bytes: bytes.to_vec(),
+            input,
+            input_name: String::new(),
+        };
+        let session = engine.build().map_err(|m| ModelError::new(path, m))?;
+        let inputs = session.inputs();
+        let outputs = session.outputs();
+        if inputs.len() != 1 || outputs.len() != 1 {
+            return Err(ModelError::new(
+                path,
+                format!(
+                    "expected one input and one output, found {} and {}",
+                    inputs.len(),
+                    outputs.len()
+                ),
+            ));
+        }
+        let input_name = inputs[0].name().to_string();
+        let mut engine = OrtEngine {
+            input_name,
+            ..engine
+        };
+        // Run one frame to check the output shape.
+        let mut s = OrtSession {
+            session,
+            input,
+            input_name: engine.input_name.clone(),
+        };
+        let probe = vec![0.0f32; input.iter().product()];
+        let (shape, _) = s.run_shaped(&probe).map_err(|m| ModelError::new(path, m))?;
+        let want = vec![1, classes as i64, input[2] as i64, input[3] as i64];
+        if shape != want {
+            return Err(ModelError::new(
+                path,
+                format!(
+                    "expected output [N, {classes}, {}, {}], found {shape:?}",
+                    input[2], input[3]
+                ),
+            ));
+        }
+        engine.input = input;
+        Ok(Box::new(engine))
+    }
+
+    impl OrtEngine {
+        fn build(&self) -> Result<ort::session::Session, String> {
+            ort::session::Session::builder()
+                .and_then(|b| b.with_intra_threads(1))
+                .and_then(|b| b.with_inter_threads(1))
+                .map_err(|e| e.to_string())?
+                .commit_from_memory(&self.bytes)
+                .map_err(|e| format!("expected an ONNX model onnxruntime can load: {e}"))
+        }
+    }
+
+    impl Engine for OrtEngine {
+        fn name(&self) -> &'static str {
+            "onnxruntime"
+        }
+
+        fn session(&self) -> Result<Box<dyn Session>, ModelError> {
+            let session = self.build().map_err(|message| ModelError {
+                file: "model".into(),
+                message,
+            })?;
+            Ok(Box::new(OrtSession {
+                session,
+                input: self.input,
+                input_name: self.input_name.clone(),
+            }))
+        }
+    }
+
+    struct OrtSession {
+        session: ort::session::Session,
+        input: [usize; 4],
+        input_name: String,
+    }
+
+    impl OrtSession {
+        fn run_shaped(&mut self, input: &[f32]) -> Result<(Vec<i64>, Vec<f32>), String> {
+            let tensor = ort::value::Tensor::from_array((self.input, input.to_vec()))
+                .map_err(|e| e.to_string())?;
+            let outputs = self
+                .session
+                .run(ort::inputs![self.input_name.as_str() => tensor])
+                .map_err(|e| e.to_string())?;
+            let (shape, data) = outputs[0]
+                .try_extract_tensor::<f32>()
+                .map_err(|e| e.to_string())?;
+            Ok((shape.to_vec(), data.to_vec()))
+        }
+    }
+
+    impl Session for OrtSession {
+        fn run(&mut self, input: &[f32]) -> Result<Vec<f32>, String> {
+            self.run_shaped(input).map(|(_, data)| data)
+        }
+    }
+}
