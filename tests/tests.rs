@@ -768,3 +768,861 @@ mod backpressure {
         assert_eq!(read.load(Ordering::SeqCst), total);
     }
 }
+
+mod import_a2d2 {
+    //! `harl import a2d2` on `fixtures/a2d2` (written by `fixtures/a2d2/make_a2d2.py`):
+    //! sequence 20180807_145028 (6 labelled frames, bus signals in the sibling
+    //! camera_lidar_semantic_bus package) and the sensor-fusion sequence
+    //! Gaimersheim/camera_lidar/20190401_121727 (3 frames, no labels).
+
+    use std::path::{Path, PathBuf};
+    use std::process::Output;
+
+    use harl::proto::foxglove;
+    use prost::Message as _;
+
+    use super::util::*;
+
+    const SEQ: &str = "20180807_145028";
+    const FUSION: &str = "20190401_121727";
+    /// Frame 0's cam_tstamp (TAI microseconds); frames are 100 ms apart.
+    const T0_US: u64 = 1_533_653_465_250_017;
+    const FRAME_US: u64 = 100_000;
+
+    fn root() -> PathBuf {
+        fixture("a2d2")
+    }
+
+    fn frames_dir(root: &Path) -> PathBuf {
+        root.join("camera_lidar_semantic")
+            .join(SEQ)
+            .join("camera/cam_front_center")
+    }
+
+    fn frame_file(root: &Path, id: u32, ext: &str) -> PathBuf {
+        frames_dir(root).join(format!("20180807145028_camera_frontcenter_{id:09}.{ext}"))
+    }
+
+    fn label_file(root: &Path, id: u32) -> PathBuf {
+        root.join("camera_lidar_semantic").join(SEQ).join(format!(
+            "label/cam_front_center/20180807145028_label_frontcenter_{id:09}.png"
+        ))
+    }
+
+    fn import(args: &[&str]) -> Output {
+        let mut all = vec!["import", "a2d2"];
+        all.extend_from_slice(args);
+        harl(&all)
+    }
+
+    fn import_ok(dir: &Path, out: &Path, extra: &[&str]) -> Output {
+        let mut args = vec![
+            "import",
+            "a2d2",
+            dir.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        run_ok(&args)
+    }
+
+    fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).expect("mkdir");
+        for entry in std::fs::read_dir(from).expect("read_dir") {
+            let entry = entry.expect("entry");
+            let target = to.join(entry.file_name());
+            if entry.file_type().expect("type").is_dir() {
+                copy_dir(&entry.path(), &target);
+            } else {
+                std::fs::copy(entry.path(), &target).expect("copy");
+            }
+        }
+    }
+
+    /// A copy of the fixture root to break, and an empty output folder.
+    fn broken(name: &str, edit: impl FnOnce(&Path)) -> (PathBuf, PathBuf) {
+        let data = scratch(&format!("a2d2-{name}-data"));
+        copy_dir(&root(), &data);
+        edit(&data);
+        (data, scratch(&format!("a2d2-{name}-out")))
+    }
+
+    /// Exit 3, one line naming `file` and containing `needle`, nothing left behind.
+    fn fails_cleanly(data: &Path, out_dir: &Path, extra: &[&str], file: &str, needle: &str) {
+        let out = out_dir.join("out.mcap");
+        let mut args = vec![data.to_str().unwrap(), "-o", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let run = import(&args);
+        let err = stderr(&run);
+        assert_eq!(run.status.code(), Some(3), "{err}");
+        let lines: Vec<&str> = err.lines().collect();
+        assert_eq!(lines.len(), 1, "one line: {err}");
+        assert!(lines[0].contains(file), "names {file}: {err}");
+        assert!(err.contains(needle), "{needle}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(
+            listing(out_dir).is_empty(),
+            "left behind: {:?}",
+            listing(out_dir)
+        );
+    }
+
+    fn metadata(path: &Path) -> std::collections::BTreeMap<String, String> {
+        let bytes = std::fs::read(path).expect("read");
+        let summary = mcap::Summary::read(&bytes)
+            .expect("summary")
+            .expect("has one");
+        let index = summary
+            .metadata_indexes
+            .iter()
+            .find(|m| m.name == "a2d2")
+            .expect("an a2d2 metadata record");
+        mcap::read::metadata(&bytes, index)
+            .expect("metadata")
+            .metadata
+    }
+
+    fn topics(path: &Path) -> std::collections::BTreeSet<String> {
+        messages(path).into_iter().map(|m| m.0).collect()
+    }
+
+    fn json(data: &[u8]) -> serde_json::Value {
+        serde_json::from_slice(data).expect("json message")
+    }
+
+    #[test]
+    fn import_then_label_flags_the_pedestrian_on_the_road_only() {
+        let dir = scratch("a2d2-e2e");
+        let (log, labelled) = (dir.join("a2d2.mcap"), dir.join("labelled.mcap"));
+        import_ok(&root(), &log, &["--sequence", SEQ]);
+        run_ok(&[
+            "label",
+            log.to_str().unwrap(),
+            "-o",
+            labelled.to_str().unwrap(),
+        ]);
+        let l = labels(&labelled);
+        assert_eq!(l.len(), 6, "every frame labelled");
+        for (i, (t, _)) in l.iter().enumerate() {
+            assert_eq!(*t, (T0_US + i as u64 * FRAME_US) * 1000);
+        }
+        let l: Vec<_> = l.into_iter().map(|(_, l)| l).collect();
+        let unsafe_frames: Vec<usize> = (0..6).filter(|&i| l[i].r#unsafe).collect();
+        assert_eq!(unsafe_frames, vec![2], "only the pedestrian on the road");
+        assert_eq!(l[2].risk_pedestrian, 1.0);
+        // On the sidewalk: low, safe; the frame after a pedestrian vanished: history.
+        assert_eq!((l[1].risk_pedestrian, l[1].r#unsafe), (0.1, false));
+        assert_eq!(l[3].risk_history, 0.5);
+        // Frame 4: a crossing with the ego car's bonnet (14% of the image) in view and
+        // no other vehicle: clear, because Ego car is Unlabeled, not a vehicle.
+        assert_eq!(l[4].risk_crossing, 0.1);
+        // Frame 5: the same crossing behind a truck: occluded.
+        assert_eq!(l[5].risk_crossing, 0.5);
+        assert_eq!(l[5].risk_pedestrian, 0.1);
+        // Bus: km/h to m/s (10 m/s at frame 0, +1 m/s^2), on the TAI clock.
+        for (i, label) in l.iter().enumerate() {
+            let expected = 10.0 + 0.1 * i as f64;
+            assert!(
+                (label.speed_mps - expected).abs() < 1e-6,
+                "frame {i}: {}",
+                label.speed_mps
+            );
+            assert!((label.acceleration_mps2 - 1.0).abs() < 1e-9);
+        }
+        // Pedal 25 % until 0.25 s, brake 40 bar from 0.35 s (of 100 bar full).
+        let actions: Vec<f64> = l.iter().map(|l| l.action.expect("action")).collect();
+        assert_eq!(actions, vec![0.25, 0.25, 0.25, 0.0, -0.4, -0.4]);
+    }
+
+    #[test]
+    fn channels_hold_the_frames_as_they_are_on_one_clock() {
+        let dir = scratch("a2d2-channels");
+        let log = dir.join("a2d2.mcap");
+        // DIR is the sequence folder itself: bus signals in the sibling package,
+        // cams_lidars.json and class_list.json two folders up.
+        let run = import_ok(&root().join("camera_lidar_semantic").join(SEQ), &log, &[]);
+        let err = stderr(&run);
+        assert_eq!(err.lines().count(), 1, "one summary line: {err}");
+        assert!(
+            err.contains("imported 6 frames of camera_lidar_semantic/20180807_145028")
+                && err.contains("frames/s"),
+            "{err}"
+        );
+        let all = messages(&log);
+        let times: Vec<u64> = all.iter().map(|m| m.1).collect();
+        assert!(
+            times.windows(2).all(|w| w[0] <= w[1]),
+            "merged in time order"
+        );
+        let ids = [91, 95, 100, 104, 109, 113];
+        let images: Vec<_> = all.iter().filter(|m| m.0 == "/camera/image").collect();
+        assert_eq!(images.len(), 6);
+        for (i, m) in images.iter().enumerate() {
+            assert_eq!(
+                m.1,
+                (T0_US + i as u64 * FRAME_US) * 1000,
+                "log_time from cam_tstamp"
+            );
+            assert_eq!(m.2, m.1);
+            let image = foxglove::CompressedImage::decode(m.4.as_slice()).expect("image");
+            assert_eq!(image.format, "png");
+            let file = std::fs::read(frame_file(&root(), ids[i], "png")).expect("png");
+            assert!(image.data == file, "frame {i}: the png bytes as they are");
+        }
+        let maps: Vec<_> = all.iter().filter(|m| m.0 == "/camera/semantic").collect();
+        assert_eq!(maps.len(), 6);
+        for (m, image) in maps.iter().zip(&images) {
+            assert_eq!(m.1, image.1, "same log_time as the frame");
+        }
+        let map = foxglove::RawImage::decode(maps[4].4.as_slice()).expect("raw image");
+        assert_eq!(
+            (map.width, map.height, map.step, map.encoding.as_str()),
+            (192, 120, 192, "mono8")
+        );
+        assert_eq!(map.data.len(), 192 * 120);
+        assert!(map.data.iter().all(|&c| c < 28), "taxonomy ids only");
+        let at = |x: usize, y: usize| map.data[y * 192 + x];
+        assert_eq!(at(96, 110), 0, "Ego car: Unlabeled");
+        assert_eq!(
+            (at(96, 5), at(60, 70), at(5, 70)),
+            (11, 1, 2),
+            "sky, road, sidewalk"
+        );
+        assert_eq!(
+            (at(45, 90), at(96, 57), at(43, 60)),
+            (27, 24, 24),
+            "crossing, lines"
+        );
+        assert!(
+            !map.data.iter().any(|c| (14..=19).contains(c)),
+            "no vehicle"
+        );
+        let calibration: Vec<_> = all
+            .iter()
+            .filter(|m| m.0 == "/camera/calibration")
+            .collect();
+        assert_eq!(calibration.len(), 1);
+        let c = foxglove::CameraCalibration::decode(calibration[0].4.as_slice()).expect("calib");
+        let cams: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(root().join("cams_lidars.json")).unwrap())
+                .unwrap();
+        let k: Vec<f64> = cams["cameras"]["front_center"]["CamMatrix"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|row| row.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+            .collect();
+        assert_eq!(c.k, k, "K row-major from CamMatrix");
+        assert_eq!((c.width, c.height), (192, 120));
+        // Speed in m/s; bus timestamps (UTC) moved 37 s onto the cameras' TAI clock.
+        let bus: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(
+                root()
+                    .join("camera_lidar_semantic_bus")
+                    .join(SEQ)
+                    .join("bus/20180807145028_bus_signals.json"),
+            )
+            .unwrap(),
+        )
+        .unwrap();
+        let first = &bus["vehicle_speed"]["values"][0];
+        let speeds: Vec<_> = all.iter().filter(|m| m.0 == "/vehicle/speed").collect();
+        assert_eq!(
+            speeds.len(),
+            bus["vehicle_speed"]["values"].as_array().unwrap().len()
+        );
+        assert_eq!(
+            speeds[0].1,
+            (first[0].as_u64().unwrap() + 37_000_000) * 1000
+        );
+        for m in &speeds {
+            let v = json(&m.4);
+            let kmh = v["vehicle_speed_kmh"].as_f64().unwrap();
+            assert!((v["speed_mps"].as_f64().unwrap() - kmh / 3.6).abs() < 1e-12);
+        }
+        let imu = all.iter().find(|m| m.0 == "/imu").expect("imu");
+        assert_eq!(json(&imu.4)["linear_acceleration"]["x"], 1.0);
+        let meta = metadata(&log);
+        for (key, value) in [
+            ("clock", "TAI"),
+            ("bus_clock_offset_s", "37"),
+            ("sequence", SEQ),
+            ("package", "camera_lidar_semantic"),
+            ("camera", "front_center"),
+            ("class_map", "a2d2"),
+            ("frames", "6"),
+            ("labelled_frames", "6"),
+            ("frames_outside_bus_range", "0"),
+        ] {
+            assert_eq!(meta.get(key).map(String::as_str), Some(value), "{key}");
+        }
+        assert!(meta["source"].ends_with(SEQ), "{}", meta["source"]);
+        assert!(meta["bus_signals"].contains("camera_lidar_semantic_bus"));
+        assert!(meta["action_mapping"].contains("100 bar"));
+    }
+
+    #[test]
+    fn unknown_colours_become_unlabeled_and_are_counted() {
+        let dir = scratch("a2d2-unknown");
+        let log = dir.join("a2d2.mcap");
+        let run = import_ok(&root(), &log, &["--sequence", SEQ]);
+        let err = stderr(&run);
+        assert!(
+            err.contains(
+                "unknown colours (as Unlabeled): 100 px in 1 of 6 frames (#123456 100 px)"
+            ),
+            "{err}"
+        );
+        let meta = metadata(&log);
+        assert_eq!(meta["unknown_colour_pixels"], "100");
+        assert_eq!(meta["frames_with_unknown_colours"], "1");
+        assert_eq!(meta["unknown_colours"], r##"{"#123456":100}"##);
+        let maps: Vec<_> = messages(&log)
+            .into_iter()
+            .filter(|m| m.0 == "/camera/semantic")
+            .collect();
+        let map = foxglove::RawImage::decode(maps[5].4.as_slice()).expect("raw image");
+        // The 10x10 patch at (0..10, 40..50) is Unlabeled.
+        assert!((40..50).all(|y| (0..10).all(|x| map.data[y * 192 + x] == 0)));
+    }
+
+    #[test]
+    fn class_map_is_data_and_another_can_be_given() {
+        let dir = scratch("a2d2-class-map");
+        // The built-in table, with Ego car turned into a car: frame 4's crossing then
+        // looks occluded by the bonnet, which is why the table says 0.
+        let table = harl::import::classes::A2D2.replace(
+            r##"{ colour = "#48d1cc", name = "Ego car", id = 0,"##,
+            r##"{ colour = "#48d1cc", name = "Ego car", id = 14,"##,
+        );
+        assert_ne!(table, harl::import::classes::A2D2);
+        let map = dir.join("ego_is_a_car.toml");
+        std::fs::write(&map, table).expect("write");
+        let (log, labelled) = (dir.join("a.mcap"), dir.join("l.mcap"));
+        import_ok(
+            &root(),
+            &log,
+            &["--sequence", SEQ, "--class-map", map.to_str().unwrap()],
+        );
+        run_ok(&[
+            "label",
+            log.to_str().unwrap(),
+            "-o",
+            labelled.to_str().unwrap(),
+        ]);
+        assert_eq!(labels(&labelled)[4].1.risk_crossing, 0.5);
+        assert_eq!(metadata(&log)["class_map_source"], map.to_str().unwrap());
+        // A broken table is a usage error naming the entry.
+        std::fs::write(&map, "name = \"x\"\ntaxonomy = \"harl28\"\nclasses = [{ colour = \"#ff00ff\", name = \"Road\", id = 99 }]\n").unwrap();
+        let out = dir.join("b.mcap");
+        let run = import(&[
+            root().to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--sequence",
+            SEQ,
+            "--class-map",
+            map.to_str().unwrap(),
+        ]);
+        assert_eq!(run.status.code(), Some(2), "{}", stderr(&run));
+        assert!(stderr(&run).contains("classes[0]") && stderr(&run).contains("99"));
+        assert!(!out.exists());
+    }
+
+    #[test]
+    fn sensor_fusion_sequence_without_labels_has_no_semantic_channel() {
+        let dir = scratch("a2d2-fusion");
+        let log = dir.join("fusion.mcap");
+        let run = import_ok(&root(), &log, &["--sequence", FUSION]);
+        assert!(
+            stderr(&run).contains("0 with semantic maps"),
+            "{}",
+            stderr(&run)
+        );
+        let t = topics(&log);
+        assert!(!t.contains("/camera/semantic"), "{t:?}");
+        for topic in [
+            "/camera/image",
+            "/camera/calibration",
+            "/vehicle/speed",
+            "/imu",
+            "/vehicle/control",
+        ] {
+            assert!(t.contains(topic), "{topic}: {t:?}");
+        }
+        let speed = messages(&log)
+            .into_iter()
+            .find(|m| m.0 == "/vehicle/speed")
+            .unwrap();
+        assert_eq!(json(&speed.4)["speed_mps"], 5.0);
+        assert_eq!(metadata(&log)["package"], "camera_lidar");
+        // harl label then asks for a model.
+        let run = harl(&[
+            "label",
+            log.to_str().unwrap(),
+            "-o",
+            dir.join("l.mcap").to_str().unwrap(),
+        ]);
+        assert_eq!(run.status.code(), Some(3));
+        assert!(
+            stderr(&run).contains("missing channel /camera/semantic"),
+            "{}",
+            stderr(&run)
+        );
+        assert!(stderr(&run).contains("--model"), "{}", stderr(&run));
+    }
+
+    #[test]
+    fn missing_bus_fails_unless_allowed() {
+        let (data, out_dir) = broken("no-bus", |d| {
+            std::fs::remove_dir_all(d.join("camera_lidar_semantic_bus")).unwrap();
+        });
+        fails_cleanly(
+            &data,
+            &out_dir,
+            &["--sequence", SEQ],
+            SEQ,
+            "missing bus signals",
+        );
+        let x = out_dir.join("x.mcap");
+        let run = import(&[
+            data.to_str().unwrap(),
+            "-o",
+            x.to_str().unwrap(),
+            "--sequence",
+            SEQ,
+        ]);
+        assert!(
+            stderr(&run).contains("--allow-missing-bus"),
+            "{}",
+            stderr(&run)
+        );
+        let log = out_dir.join("no_bus.mcap");
+        import_ok(&data, &log, &["--sequence", SEQ, "--allow-missing-bus"]);
+        let t = topics(&log);
+        assert!(
+            t.contains("/camera/semantic") && !t.contains("/vehicle/speed"),
+            "{t:?}"
+        );
+        assert_eq!(metadata(&log)["bus_signals"], "none");
+    }
+
+    #[test]
+    fn backwards_timestamp() {
+        let (data, out_dir) = broken("backwards", |d| {
+            let json = frame_file(d, 104, "json");
+            let text = std::fs::read_to_string(&json).unwrap();
+            let moved = text.replace(
+                &(T0_US + 3 * FRAME_US).to_string(),
+                &(T0_US + FRAME_US / 2).to_string(),
+            );
+            assert_ne!(text, moved);
+            std::fs::write(&json, moved).unwrap();
+        });
+        fails_cleanly(
+            &data,
+            &out_dir,
+            &["--sequence", SEQ],
+            "20180807145028_camera_frontcenter_000000104.json",
+            "goes backwards",
+        );
+    }
+
+    #[test]
+    fn missing_frame_json_and_json_without_cam_tstamp() {
+        let (data, out_dir) = broken("no-json", |d| {
+            std::fs::remove_file(frame_file(d, 95, "json")).unwrap();
+        });
+        fails_cleanly(
+            &data,
+            &out_dir,
+            &["--sequence", SEQ],
+            "20180807145028_camera_frontcenter_000000095.png",
+            "missing frame json",
+        );
+        let (data, out_dir) = broken("no-tstamp", |d| {
+            std::fs::write(frame_file(d, 95, "json"), r#"{"cam_name": "front_center"}"#).unwrap();
+        });
+        fails_cleanly(
+            &data,
+            &out_dir,
+            &["--sequence", SEQ],
+            "20180807145028_camera_frontcenter_000000095.json",
+            "no cam_tstamp key",
+        );
+    }
+
+    #[test]
+    fn corrupt_pngs() {
+        let (data, out_dir) = broken("cut-label", |d| {
+            let label = label_file(d, 100);
+            let bytes = std::fs::read(&label).unwrap();
+            std::fs::write(&label, &bytes[..bytes.len() / 2]).unwrap();
+        });
+        fails_cleanly(
+            &data,
+            &out_dir,
+            &["--sequence", SEQ],
+            "20180807145028_label_frontcenter_000000100.png",
+            "label image",
+        );
+        let (data, out_dir) = broken("bad-label-data", |d| {
+            // Whole chunks, but the compressed pixels are garbage: only decoding finds it.
+            let label = label_file(d, 100);
+            let mut bytes = std::fs::read(&label).unwrap();
+            let idat = bytes.windows(4).position(|w| w == b"IDAT").unwrap();
+            for b in &mut bytes[idat + 4..idat + 40] {
+                *b = 0xa5;
+            }
+            std::fs::write(&label, bytes).unwrap();
+        });
+        fails_cleanly(
+            &data,
+            &out_dir,
+            &["--sequence", SEQ],
+            "20180807145028_label_frontcenter_000000100.png",
+            "label image",
+        );
+        let (data, out_dir) = broken("not-png", |d| {
+            std::fs::write(frame_file(d, 109, "png"), b"not a png at all").unwrap();
+        });
+        fails_cleanly(
+            &data,
+            &out_dir,
+            &["--sequence", SEQ],
+            "20180807145028_camera_frontcenter_000000109.png",
+            "signature",
+        );
+    }
+
+    #[test]
+    fn wrong_folder_names_what_was_looked_for() {
+        let out_dir = scratch("a2d2-wrong");
+        let bad = fixture("bad");
+        fails_cleanly(
+            &bad,
+            &out_dir,
+            &[],
+            bad.to_str().unwrap(),
+            "not an A2D2 folder: looked for camera/cam_front_center/",
+        );
+        fails_cleanly(
+            &root(),
+            &out_dir,
+            &["--camera", "rear_center"],
+            "a2d2",
+            "cam_rear_center",
+        );
+        let missing = out_dir.join("nowhere");
+        let run = import(&[
+            missing.to_str().unwrap(),
+            "-o",
+            out_dir.join("o.mcap").to_str().unwrap(),
+        ]);
+        assert_eq!(run.status.code(), Some(3));
+        assert!(
+            stderr(&run).contains("nowhere: cannot read"),
+            "{}",
+            stderr(&run)
+        );
+        fails_cleanly(
+            &root(),
+            &out_dir,
+            &["--sequence", "20990101_000000"],
+            "a2d2",
+            "sequence 20990101_000000",
+        );
+        assert!(listing(&out_dir).is_empty());
+    }
+
+    #[test]
+    fn usage_errors_exit_2() {
+        let out_dir = scratch("a2d2-usage");
+        let out = out_dir.join("o.mcap");
+        let o = out.to_str().unwrap();
+        let r = root();
+        let dir = r.to_str().unwrap();
+        let several = import(&[dir, "-o", o]);
+        assert_eq!(several.status.code(), Some(2));
+        let err = stderr(&several);
+        assert!(
+            err.contains(SEQ) && err.contains(FUSION) && err.contains("--sequence"),
+            "{err}"
+        );
+        for flags in [
+            &["--full-brake-bar", "0"][..],
+            &["--brake-threshold-bar", "200"],
+            &["--full-pedal-pct", "101"],
+            &["--camera", "../etc"],
+            &["--threads", "0"],
+        ] {
+            let mut args = vec![dir, "-o", o, "--sequence", SEQ];
+            args.extend_from_slice(flags);
+            let run = import(&args);
+            assert_eq!(run.status.code(), Some(2), "{flags:?}: {}", stderr(&run));
+            assert_eq!(stderr(&run).lines().count(), 1, "{}", stderr(&run));
+        }
+        assert!(listing(&out_dir).is_empty());
+    }
+
+    #[test]
+    fn action_mapping_flags_change_the_actions() {
+        let dir = scratch("a2d2-action");
+        let log = dir.join("a.mcap");
+        import_ok(
+            &root(),
+            &log,
+            &[
+                "--sequence",
+                SEQ,
+                "--full-brake-bar",
+                "80",
+                "--full-pedal-pct",
+                "50",
+            ],
+        );
+        let actions: Vec<f64> = messages(&log)
+            .into_iter()
+            .filter(|m| m.0 == "/vehicle/control")
+            .map(|m| json(&m.4)["action"].as_f64().unwrap())
+            .collect();
+        assert_eq!(actions.first(), Some(&0.5), "25 % of a 50 % full pedal");
+        assert_eq!(actions.last(), Some(&-0.5), "40 bar of 80");
+        assert!(actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+        assert_eq!(metadata(&log)["full_brake_bar"], "80");
+    }
+}
+
+mod model {
+    use super::util::*;
+
+    fn model(name: &str) -> String {
+        fixture(&format!("models/{name}"))
+            .to_str()
+            .unwrap()
+            .to_string()
+    }
+
+    fn unlabelled_log(dir: &std::path::Path) -> std::path::PathBuf {
+        let log = dir.join("fleet.mcap");
+        run_ok(&[
+            "synth",
+            "-o",
+            log.to_str().unwrap(),
+            "--frames",
+            "30",
+            "--no-semantic",
+        ]);
+        log
+    }
+
+    #[test]
+    fn a_real_model_segments_a_log_without_maps_end_to_end() {
+        let dir = scratch("model-e2e");
+        let log = unlabelled_log(&dir);
+        let out = dir.join("out.mcap");
+        // Without a model the semantic channel is missing.
+        let run = harl(&["label", log.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+        assert_eq!(run.status.code(), Some(3));
+        assert!(stderr(&run).contains("give --model"), "{}", stderr(&run));
+        run_ok(&[
+            "label",
+            log.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--model",
+            &model("unet_tiny.onnx"),
+            "--write-semantic",
+            "--threads",
+            "2",
+        ]);
+        let l = labels(&out);
+        assert_eq!(l.len(), 30);
+        let maps: Vec<_> = messages(&out)
+            .into_iter()
+            .filter(|m| m.0 == "/harl/semantic")
+            .collect();
+        assert_eq!(maps.len(), 30);
+        let label_times: Vec<u64> = l.iter().map(|(t, _)| *t).collect();
+        let map_times: Vec<u64> = maps.iter().map(|m| m.1).collect();
+        assert_eq!(label_times, map_times, "maps and labels in frame order");
+        // The model's sha256 is in the metadata record.
+        let sha = std::process::Command::new("sha256sum")
+            .arg(model("unet_tiny.onnx"))
+            .output()
+            .expect("sha256sum");
+        let sha = String::from_utf8_lossy(&sha.stdout)
+            .split_whitespace()
+            .next()
+            .unwrap_or_default()
+            .to_string();
+        let bytes = std::fs::read(&out).expect("read");
+        let summary = mcap::Summary::read(&bytes)
+            .expect("summary")
+            .expect("has summary");
+        let index = summary
+            .metadata_indexes
+            .iter()
+            .find(|m| m.name == "harl")
+            .expect("harl record");
+        let start = index.offset as usize + 9;
+        let record = mcap::parse_record(
+            mcap::records::op::METADATA,
+            &bytes[start..start + index.length as usize - 9],
+        )
+        .expect("metadata record");
+        let mcap::records::Record::Metadata(meta) = record else {
+            panic!("not metadata")
+        };
+        assert_eq!(meta.metadata.get("model_sha256"), Some(&sha));
+        assert_eq!(
+            meta.metadata.get("engine").map(String::as_str),
+            Some("tract")
+        );
+    }
+
+    #[test]
+    fn the_logs_own_maps_win_unless_the_model_is_preferred() {
+        let dir = scratch("model-prefer");
+        let (a, b, c) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"));
+        let input = fixture("crossing.mcap");
+        run_ok(&["label", input.to_str().unwrap(), "-o", a.to_str().unwrap()]);
+        run_ok(&[
+            "label",
+            input.to_str().unwrap(),
+            "-o",
+            b.to_str().unwrap(),
+            "--model",
+            &model("unet_tiny.onnx"),
+        ]);
+        run_ok(&[
+            "label",
+            input.to_str().unwrap(),
+            "-o",
+            c.to_str().unwrap(),
+            "--model",
+            &model("unet_tiny.onnx"),
+            "--prefer-model",
+        ]);
+        let unsafe_of = |p: &std::path::Path| {
+            labels(p)
+                .iter()
+                .map(|(_, l)| l.r#unsafe)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(
+            unsafe_of(&a),
+            unsafe_of(&b),
+            "ground truth used when present"
+        );
+        assert_ne!(
+            unsafe_of(&a),
+            unsafe_of(&c),
+            "the untrained model sees other things"
+        );
+    }
+
+    #[test]
+    fn models_that_break_the_contract_exit_2_naming_the_file() {
+        let dir = scratch("model-bad");
+        let out = dir.join("out.mcap");
+        let input = fixture("crossing.mcap");
+        for (name, needle) in [
+            (
+                "bad_rgb_input.onnx",
+                "expected 1 input channels (grey), found 3",
+            ),
+            ("bad_classes21.onnx", "expected output [N, 28, 224, 224]"),
+            ("bad_size256.onnx", "expected 224 input rows, found 256"),
+            ("not_onnx.onnx", "expected an ONNX model"),
+            ("missing.onnx", "cannot read the model"),
+        ] {
+            let path = model(name);
+            let run = harl(&[
+                "label",
+                input.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--model",
+                &path,
+                "--prefer-model",
+            ]);
+            let err = stderr(&run);
+            assert_eq!(run.status.code(), Some(2), "{name}: {err}");
+            assert!(err.contains(&path) && err.contains(needle), "{name}: {err}");
+            assert_eq!(err.lines().count(), 1, "{err}");
+        }
+        assert!(listing(&dir).is_empty());
+    }
+
+    #[test]
+    fn other_class_counts_work_when_the_configuration_says_so() {
+        let dir = scratch("model-classes");
+        let cfg = dir.join("harl.toml");
+        std::fs::write(
+            &cfg,
+            "[classes]\ncount = 21\nroad_surface = [1]\ncrossing = []\n",
+        )
+        .expect("write");
+        let out = dir.join("out.mcap");
+        run_ok(&[
+            "label",
+            fixture("crossing.mcap").to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--model",
+            &model("bad_classes21.onnx"),
+            "--prefer-model",
+            "--config",
+            cfg.to_str().unwrap(),
+        ]);
+        assert_eq!(labels(&out).len(), 80);
+    }
+
+    #[cfg(feature = "onnxruntime")]
+    #[test]
+    fn onnxruntime_and_tract_agree_on_the_tiny_model() {
+        let Some(lib) = std::env::var_os("ORT_DYLIB_PATH") else {
+            eprintln!(
+                "onnxruntime_and_tract_agree_on_the_tiny_model: ORT_DYLIB_PATH is not set: the onnxruntime engine is not tested"
+            );
+            return;
+        };
+        let dir = scratch("model-ort");
+        let log = unlabelled_log(&dir);
+        let maps = |engine: &str| {
+            let out = dir.join(format!("{engine}.mcap"));
+            run_ok(&[
+                "label",
+                log.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--model",
+                &model("unet_tiny.onnx"),
+                "--engine",
+                engine,
+                "--ort-lib",
+                lib.to_str().unwrap(),
+                "--write-semantic",
+            ]);
+            messages(&out)
+                .into_iter()
+                .filter(|m| m.0 == "/harl/semantic")
+                .map(|m| m.4)
+                .collect::<Vec<_>>()
+        };
+        let (a, b) = (maps("tract"), maps("onnxruntime"));
+        assert_eq!(a.len(), 30);
+        let same: usize = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| x.iter().zip(y).filter(|(p, q)| p == q).count())
+            .sum();
+        let total: usize = a.iter().map(Vec::len).sum();
+        assert!(
+            same as f64 >= 0.999 * total as f64,
+            "{same} of {total} bytes agree"
+        );
+    }
+}

@@ -3,7 +3,9 @@
 #   1. Python packages for the fixture scripts, the peer and the decode check;
 #   2. the harl binary, then the public Python mcap reader decoding harl's output
 #      (full and sidecar) and comparing every label with the Python peer;
-#   3. cargo test: unit tests and the integration tests on the fixture logs.
+#   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
+#   4. cargo test: unit tests and the integration tests on the fixture logs; then the
+#      model tests again with the onnxruntime engine, loading the wheel's library.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,4 +24,16 @@ for log in crossing variants; do
   python3 tests/python/check_output.py "fixtures/$log.mcap" "$out/$log.sidecar.mcap" --sidecar
 done
 
+for log in crossing variants; do
+  "$harl" label "fixtures/$log.mcap" -o "$out/$log.model.mcap" --quiet \
+    --model fixtures/models/unet_tiny.onnx --prefer-model --write-semantic
+  python3 tools/ort_peer.py agree fixtures/models/unet_tiny.onnx "fixtures/$log.mcap" "$out/$log.model.mcap"
+done
+
+ort_lib=$(python3 -c 'import glob, os, onnxruntime; print((glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so.*")) or [""])[0])')
+if [ -n "$ort_lib" ]; then
+  ORT_DYLIB_PATH="$ort_lib" cargo test --locked --features onnxruntime --test tests model
+else
+  echo "onnxruntime's shared library was not found: the onnxruntime engine is not tested"
+fi
 cargo test --locked

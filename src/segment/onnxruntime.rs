@@ -3,20 +3,15 @@
 //! that the onnxruntime wheel ships in its `capi/` folder), found through `--ort-lib` or
 //! the `ORT_DYLIB_PATH` environment variable.
 
-use std::path::Path;
-
-use super::engine::{Engine, ModelError};
-use crate::config::Config;
-
 /// Loads a model with onnxruntime.
 #[cfg(not(feature = "onnxruntime"))]
 pub fn load(
-    path: &Path,
+    path: &std::path::Path,
     _bytes: &[u8],
-    _config: &Config,
-    _library: Option<&Path>,
-) -> Result<Box<dyn Engine>, ModelError> {
-    Err(ModelError::new(
+    _config: &crate::config::Config,
+    _library: Option<&std::path::Path>,
+) -> Result<Box<dyn super::engine::Engine>, super::engine::ModelError> {
+    Err(super::engine::ModelError::new(
         path,
         "this harl was built without the onnxruntime engine: build with `--features onnxruntime`, or use --engine tract",
     ))
@@ -34,14 +29,14 @@ mod with_ort {
     use crate::config::Config;
 
     /// Only one onnxruntime environment per process.
-    static INIT: Mutex<Option<String>> = Mutex::new(None);
+    static ENVIRONMENT: Mutex<Option<ort::environment::Environment>> = Mutex::new(None);
 
-    fn init(library: Option<&Path>) -> Result<(), String> {
-        let mut done = INIT
+    fn init(library: Option<&Path>) -> Result<ort::environment::Environment, String> {
+        let mut current = ENVIRONMENT
             .lock()
             .map_err(|_| "onnxruntime initialisation panicked".to_string())?;
-        if done.is_some() {
-            return Ok(());
+        if let Some(e) = current.as_ref() {
+            return Ok(e.clone());
         }
         let lib = match library {
             Some(p) => p.to_path_buf(),
@@ -55,16 +50,18 @@ mod with_ort {
                 lib.display()
             ));
         }
-        ort::init_from(&lib)
+        let built = ort::init_from(&lib)
             .map_err(|e| format!("cannot load {}: {e}", lib.display()))?
             .with_name("harl")
-            .commit();
-        *done = Some(lib.display().to_string());
-        Ok(())
+            .build()
+            .map_err(|e| format!("cannot start onnxruntime from {}: {e}", lib.display()))?;
+        *current = Some(built.clone());
+        Ok(built)
     }
 
     /// A model checked and held as bytes; each session builds its own onnxruntime session.
     pub struct OrtEngine {
+        env: ort::environment::Environment,
         bytes: Vec<u8>,
         input: [usize; 4],
         input_name: String,
@@ -77,9 +74,10 @@ mod with_ort {
         config: &Config,
         library: Option<&Path>,
     ) -> Result<Box<dyn Engine>, ModelError> {
-        init(library).map_err(|m| ModelError::new(path, m))?;
+        let env = init(library).map_err(|m| ModelError::new(path, m))?;
         let (input, classes) = expected_shapes(config);
         let engine = OrtEngine {
+            env,
             bytes: bytes.to_vec(),
             input,
             input_name: String::new(),
@@ -126,9 +124,11 @@ mod with_ort {
 
     impl OrtEngine {
         fn build(&self) -> Result<ort::session::Session, String> {
-            ort::session::Session::builder()
-                .and_then(|b| b.with_intra_threads(1))
-                .and_then(|b| b.with_inter_threads(1))
+            ort::session::Session::builder(&self.env)
+                .map_err(|e| e.to_string())?
+                .with_intra_threads(1)
+                .map_err(|e| e.to_string())?
+                .with_inter_threads(1)
                 .map_err(|e| e.to_string())?
                 .commit_from_memory(&self.bytes)
                 .map_err(|e| format!("expected an ONNX model onnxruntime can load: {e}"))
