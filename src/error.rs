@@ -80,6 +80,9 @@ pub enum Error {
     /// The model does not fit the contract, or inference failed.
     #[error(transparent)]
     Model(#[from] ModelError),
+    /// A dataset cannot be imported.
+    #[error(transparent)]
+    Import(#[from] crate::import::ImportError),
     /// The output cannot be written.
     #[error("{file}: cannot write: {message}")]
     Write {
@@ -100,6 +103,7 @@ impl Error {
             | Self::Decode { .. }
             | Self::MissingChannel { .. } => ErrorKind::BadInput,
             Self::Write { .. } => ErrorKind::Output,
+            Self::Import(e) => e.kind(),
         }
     }
 }

@@ -16,7 +16,8 @@
 //! - [`risk`]: the [`risk::RiskTracker`] deciding c_t;
 //! - [`distance`] and [`reward`]: pure functions of METHOD.md sections 4 and 5;
 //! - [`pipeline`]: the tokio stages joined by bounded channels, over byte streams;
-//! - [`files`]: paths, `-`, and atomic output files.
+//! - [`files`]: paths, `-`, and atomic output files;
+//! - [`import`]: datasets on disk (A2D2) to logs `harl label` takes.
 //!
 //! Configuration is data ([`config::Config`]); errors carry the file, the record or
 //! topic, and what was expected ([`Error`]).
@@ -30,6 +31,7 @@ pub mod decode;
 pub mod distance;
 pub mod error;
 pub mod files;
+pub mod import;
 pub mod inspect;
 pub mod map;
 pub mod mcap_io;

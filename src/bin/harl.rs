@@ -56,6 +56,11 @@ enum Command {
         #[arg(long)]
         no_semantic: bool,
     },
+    /// Turn a dataset's recordings into a log `harl label` takes (INTERFACE.md topics).
+    Import {
+        #[command(subcommand)]
+        dataset: harl::import::Dataset,
+    },
 }
 
 #[derive(clap::Args)]
@@ -226,6 +231,31 @@ fn label(args: LabelArgs) -> Result<(), Error> {
     Ok(())
 }
 
+fn import(dataset: harl::import::Dataset) -> Result<(), Error> {
+    let harl::import::Dataset::A2d2(args) = dataset;
+    let started = Instant::now();
+    let plan = harl::import::a2d2::plan(&args)?;
+    let bar = (!args.quiet && std::io::stderr().is_terminal())
+        .then(|| progress_bar(Some(plan.frame_count())));
+    let progress: Arc<dyn Progress> = match &bar {
+        Some(b) => Arc::new(Bar(b.clone())),
+        None => Arc::new(Quiet),
+    };
+    let result = plan.write(progress.as_ref());
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let report = result?;
+    if !args.quiet {
+        let source = args.dir.display().to_string();
+        eprintln!(
+            "{}",
+            report.summary_line(&source, started.elapsed().as_secs_f64())
+        );
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<(), Error> {
     match cli.command {
         Command::Label(args) => label(args),
@@ -249,6 +279,7 @@ fn run(cli: Cli) -> Result<(), Error> {
             seed,
             no_semantic,
         } => harl::synth::write_file(&output, frames, seed, !no_semantic),
+        Command::Import { dataset } => import(dataset),
     }
 }
 
