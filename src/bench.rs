@@ -75,6 +75,12 @@ pub struct BenchArgs {
     /// Runs of each measurement; the best is reported.
     #[arg(long, default_value_t = 3)]
     pub runs: u32,
+    /// Benchmark model labelling with this ONNX model instead (frames default to 100).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Inference threads for --model (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -154,8 +160,224 @@ fn measure_peer(args: &BenchArgs, log: &Path) -> Option<Measure> {
     best
 }
 
+/// Bare inference: `workers` threads, each with its own session, `frames` in all.
+fn bare_inference(
+    engine: &dyn crate::segment::engine::Engine,
+    input: &[f32],
+    workers: usize,
+    frames: usize,
+) -> Result<f64, Error> {
+    let sessions = (0..workers)
+        .map(|_| engine.session())
+        .collect::<Result<Vec<_>, _>>()?;
+    let ready = std::sync::Barrier::new(workers + 1);
+    let seconds = std::thread::scope(|scope| {
+        let handles: Vec<_> = sessions
+            .into_iter()
+            .enumerate()
+            .map(|(i, mut session)| {
+                let share = frames / workers + usize::from(i < frames % workers);
+                let ready = &ready;
+                std::thread::Builder::new()
+                    .name(format!("harl-bench-{i}"))
+                    .spawn_scoped(scope, move || {
+                        // One untimed warm-up frame each, then the timed share.
+                        let warm = session.run(input).map(|_| ());
+                        ready.wait();
+                        warm.and_then(|()| (0..share).try_for_each(|_| session.run(input).map(|_| ())))
+                    })
+            })
+            .collect::<Result<_, _>>()
+            .map_err(|e| Error::Usage(format!("cannot start a bench thread: {e}")))?;
+        ready.wait();
+        let start = std::time::Instant::now();
+        for h in handles {
+            h.join()
+                .map_err(|_| Error::Usage("a bench thread panicked".into()))?
+                .map_err(|m| Error::Usage(format!("inference failed: {m}")))?;
+        }
+        Ok::<f64, Error>(start.elapsed().as_secs_f64())
+    })?;
+    Ok(frames as f64 / seconds)
+}
+
+fn label_with_model(
+    log: &Path,
+    out: &Path,
+    model: &Path,
+    engine: &str,
+    threads: usize,
+) -> Result<Measure, Error> {
+    let exe = std::env::current_exe()
+        .map_err(|e| Error::Usage(format!("cannot find harl itself: {e}")))?;
+    let json = out.with_extension("summary.json");
+    let status = Command::new(&exe)
+        .arg("label")
+        .arg(log)
+        .arg("-o")
+        .arg(out)
+        .args([
+            "--quiet",
+            "--write-semantic",
+            "--engine",
+            engine,
+            "--threads",
+        ])
+        .arg(threads.to_string())
+        .arg("--model")
+        .arg(model)
+        .arg("--summary-json")
+        .arg(&json)
+        .status()
+        .map_err(|e| Error::Usage(format!("cannot run harl label: {e}")))?;
+    if !status.success() {
+        return Err(Error::Usage(format!("harl label --model failed: {status}")));
+    }
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap_or_default())
+            .unwrap_or_default();
+    Ok(Measure {
+        frames: v["frames"].as_u64().unwrap_or(0),
+        fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
+        rss_mib: v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1 << 20) as f64,
+    })
+}
+
+fn python_json(args: &BenchArgs, script_args: &[&std::ffi::OsStr]) -> Option<serde_json::Value> {
+    let script = args.peer.with_file_name("ort_peer.py");
+    let out = Command::new(&args.python)
+        .arg(&script)
+        .args(script_args)
+        .output()
+        .ok()?;
+    if !out.status.success() {
+        eprintln!(
+            "harl bench: {} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+        return None;
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.lines().last().unwrap_or("")).ok()
+}
+
+/// Model labelling end to end next to bare inference (tract, onnxruntime) on the same
+/// ONNX file and thread count, and the argmax agreement with onnxruntime.
+fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
+    let frames = if args.frames == 2_000 {
+        100
+    } else {
+        args.frames
+    };
+    let config = Config::default();
+    let log = args.dir.join(format!("synth-fleet-{frames}.mcap"));
+    if !log.exists() {
+        crate::synth::write_file(&log, frames, 1, false)?;
+    }
+    let input = {
+        let grey = crate::segment::preprocess::Grey {
+            width: 224,
+            height: 224,
+            data: crate::synth::scene(30, 0),
+        };
+        crate::segment::preprocess::normalised_input(&grey, 224, &config.model)
+    };
+    println!(
+        "model {} on {} frames of 224x224, {threads} threads",
+        model.display(),
+        frames
+    );
+    println!("{:<44} {:>10}", "", "frames/s");
+    let (tract, _) = crate::segment::engine::load(
+        crate::segment::engine::EngineKind::Tract,
+        model,
+        &config,
+        None,
+    )?;
+    let bare = bare_inference(tract.as_ref(), &input, threads, frames as usize)?;
+    println!("{:<44} {:>10.2}", "tract, bare inference", bare);
+    let out = args.dir.join("model-tract.mcap");
+    let e2e = label_with_model(&log, &out, model, "tract", threads)?;
+    println!(
+        "{:<44} {:>10.2}   ({:.0}% of bare, peak {:.0} MiB)",
+        "harl label --engine tract (end to end)",
+        e2e.fps,
+        100.0 * e2e.fps / bare,
+        e2e.rss_mib
+    );
+    if cfg!(feature = "onnxruntime") && std::env::var_os("ORT_DYLIB_PATH").is_some() {
+        let (ort, _) = crate::segment::engine::load(
+            crate::segment::engine::EngineKind::Onnxruntime,
+            model,
+            &config,
+            None,
+        )?;
+        let bare = bare_inference(ort.as_ref(), &input, threads, frames as usize)?;
+        println!(
+            "{:<44} {:>10.2}",
+            "onnxruntime via harl, bare inference", bare
+        );
+        let out = args.dir.join("model-ort.mcap");
+        let e2e = label_with_model(&log, &out, model, "onnxruntime", threads)?;
+        println!(
+            "{:<44} {:>10.2}",
+            "harl label --engine onnxruntime (end to end)", e2e.fps
+        );
+    } else {
+        println!("(onnxruntime engine: build with --features onnxruntime and set ORT_DYLIB_PATH)");
+    }
+    let t = threads.to_string();
+    let n = frames.to_string();
+    let py = python_json(
+        args,
+        &[
+            "bench".as_ref(),
+            model.as_os_str(),
+            "--threads".as_ref(),
+            t.as_ref(),
+            "--frames".as_ref(),
+            n.as_ref(),
+        ],
+    );
+    if let Some(v) = py {
+        println!(
+            "{:<44} {:>10.2}",
+            "onnxruntime (Python), bare inference",
+            v["frames_per_s"].as_f64().unwrap_or(0.0)
+        );
+    }
+    let agree = python_json(
+        args,
+        &[
+            "agree".as_ref(),
+            model.as_os_str(),
+            log.as_os_str(),
+            out.as_os_str(),
+        ],
+    );
+    if let Some(v) = agree {
+        println!(
+            "{:<44} {:>10.5}",
+            "argmax agreement, harl (tract) vs onnxruntime",
+            v["agreement"].as_f64().unwrap_or(0.0)
+        );
+    }
+    Ok(())
+}
+
 /// Runs the benchmark and prints a table.
 pub fn run(args: &BenchArgs) -> Result<(), Error> {
+    if let Some(model) = &args.model {
+        std::fs::create_dir_all(&args.dir).map_err(|e| Error::Write {
+            file: args.dir.display().to_string(),
+            message: e.to_string(),
+        })?;
+        return run_model(args, model);
+    }
     std::fs::create_dir_all(&args.dir).map_err(|e| Error::Write {
         file: args.dir.display().to_string(),
         message: e.to_string(),
