@@ -5,8 +5,10 @@
 use std::path::PathBuf;
 
 /// (schema file, descriptor set file name in OUT_DIR)
-const SCHEMAS: [(&str, &str); 4] = [
+const SCHEMAS: [(&str, &str); 5] = [
     ("harl/v1/reward.proto", "harl.v1.RewardLabel.fds"),
+    // Every simulator message (harl.v1.VehicleSpeed, Imu, Actors, ...) is in this one file.
+    ("harl/v1/sim.proto", "harl.v1.sim.fds"),
     (
         "foxglove/CompressedImage.proto",
         "foxglove.CompressedImage.fds",

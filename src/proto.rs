@@ -19,6 +19,10 @@ pub mod foxglove {
 /// FileDescriptorSet of `harl.v1.RewardLabel` (with google/protobuf/timestamp.proto).
 pub const REWARD_LABEL_FDS: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/harl.v1.RewardLabel.fds"));
+/// FileDescriptorSet of the simulator's messages (`harl.v1.VehicleSpeed`, `harl.v1.Imu`,
+/// `harl.v1.VehicleControl`, `harl.v1.Collision`, `harl.v1.PedestrianDistance`,
+/// `harl.v1.Actors`, `harl.v1.Episode`; with google/protobuf/timestamp.proto).
+pub const SIM_FDS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/harl.v1.sim.fds"));
 /// FileDescriptorSet of `foxglove.RawImage`.
 pub const RAW_IMAGE_FDS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.RawImage.fds"));
 /// FileDescriptorSet of `foxglove.CompressedImage`.
