@@ -17,7 +17,8 @@
 //! - [`distance`] and [`reward`]: pure functions of METHOD.md sections 4 and 5;
 //! - [`pipeline`]: the tokio stages joined by bounded channels, over byte streams;
 //! - [`files`]: paths, `-`, and atomic output files;
-//! - [`import`]: datasets on disk (A2D2) to logs `harl label` takes.
+//! - [`import`]: datasets on disk (A2D2) to logs `harl label` takes;
+//! - [`sim`]: the occluded-crossing simulator ([`sim::Sim`]) that writes logs to label.
 //!
 //! Configuration is data ([`config::Config`]); errors carry the file, the record or
 //! topic, and what was expected ([`Error`]).
@@ -40,6 +41,7 @@ pub mod proto;
 pub mod reward;
 pub mod risk;
 pub mod segment;
+pub mod sim;
 pub mod synth;
 
 pub use config::Config;
