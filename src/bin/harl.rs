@@ -61,6 +61,33 @@ enum Command {
         #[command(subcommand)]
         dataset: harl::import::Dataset,
     },
+    /// Simulate the occluded-crossing scenario into a log `harl label` takes.
+    Simulate(SimulateArgs),
+}
+
+#[derive(clap::Args)]
+struct SimulateArgs {
+    /// Output MCAP log.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Episodes, one after another in the log.
+    #[arg(long, default_value_t = 1)]
+    episodes: u32,
+    /// Seed of every episode's variety; the same arguments give the same bytes.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Pedestrian traffic.
+    #[arg(long, value_enum, default_value_t = harl::sim::Traffic::Low)]
+    traffic: harl::sim::Traffic,
+    /// What is parked before the crossing: a small car (partial) or a van (full).
+    #[arg(long, value_enum, default_value_t = harl::sim::Occlusion::Full)]
+    occlusion: harl::sim::Occlusion,
+    /// Who drives.
+    #[arg(long, value_enum, default_value_t = harl::sim::PolicyKind::Rule)]
+    policy: harl::sim::PolicyKind,
+    /// No summary line.
+    #[arg(short, long)]
+    quiet: bool,
 }
 
 #[derive(clap::Args)]
@@ -256,6 +283,23 @@ fn import(dataset: harl::import::Dataset) -> Result<(), Error> {
     Ok(())
 }
 
+fn simulate(args: SimulateArgs) -> Result<(), Error> {
+    let options = harl::sim::RunOptions {
+        episodes: args.episodes,
+        seed: args.seed,
+        scenario: harl::sim::ScenarioOptions {
+            traffic: args.traffic,
+            occlusion: args.occlusion,
+        },
+        policy: args.policy,
+    };
+    let summary = harl::sim::simulate_file(&args.output, &options)?;
+    if !args.quiet {
+        eprintln!("{}", summary.line(&args.output.display().to_string()));
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<(), Error> {
     match cli.command {
         Command::Label(args) => label(args),
@@ -280,6 +324,7 @@ fn run(cli: Cli) -> Result<(), Error> {
             no_semantic,
         } => harl::synth::write_file(&output, frames, seed, !no_semantic),
         Command::Import { dataset } => import(dataset),
+        Command::Simulate(args) => simulate(args),
     }
 }
 
