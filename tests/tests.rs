@@ -1626,3 +1626,172 @@ mod model {
         );
     }
 }
+
+mod simulate {
+    use std::collections::BTreeMap;
+
+    use harl::proto::harl::v1::{Actors, Episode, PedestrianDistance, episode};
+
+    use super::util::*;
+
+    /// The command recorded in fixtures/README.md for fixtures/sim_low_full.mcap.
+    const FIXTURE_ARGS: [&str; 11] = [
+        "--episodes",
+        "1",
+        "--seed",
+        "0",
+        "--traffic",
+        "low",
+        "--occlusion",
+        "full",
+        "--policy",
+        "rule",
+        "--quiet",
+    ];
+
+    fn simulate(out: &std::path::Path, args: &[&str]) -> std::process::Output {
+        let mut all = vec!["simulate", "-o", out.to_str().unwrap()];
+        all.extend_from_slice(args);
+        run_ok(&all)
+    }
+
+    fn decoded<M: prost::Message + Default>(
+        messages: &[(String, u64, u64, u32, Vec<u8>)],
+        topic: &str,
+    ) -> Vec<(u64, M)> {
+        messages
+            .iter()
+            .filter(|m| m.0 == topic)
+            .map(|m| (m.1, M::decode(m.4.as_slice()).expect(topic)))
+            .collect()
+    }
+
+    #[test]
+    fn rule_driver_crossing_frames_are_flagged_unsafe() {
+        let dir = scratch("sim-label");
+        let (log, out) = (dir.join("sim.mcap"), dir.join("labelled.mcap"));
+        simulate(
+            &log,
+            &[
+                "--episodes",
+                "4",
+                "--seed",
+                "3",
+                "--traffic",
+                "low",
+                "--occlusion",
+                "full",
+                "--policy",
+                "rule",
+            ],
+        );
+        // No configuration: the default topics and schemas are what harl reads.
+        run_ok(&["label", log.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+        let all = messages(&out);
+        let labels: BTreeMap<u64, _> = labels(&out).into_iter().collect();
+        let actors = decoded::<Actors>(&all, "/sim/actors");
+        assert_eq!(labels.len(), actors.len(), "every frame labelled");
+        // Frames where the scripted pedestrian is on the road ahead of the ego and the
+        // camera shows it as a blob: all unsafe.
+        let mut crossing = 0;
+        for (t, frame) in &actors {
+            let ego = &frame.actors[0];
+            let front = ego.position.as_ref().unwrap().x + ego.size.as_ref().unwrap().x / 2.0;
+            let p = frame.actors.iter().find(|a| a.scripted).unwrap();
+            let ahead = p.position.as_ref().unwrap().x > front;
+            if p.on_road && ahead && p.visible_pixels >= 12 {
+                crossing += 1;
+                let l = &labels[t];
+                assert!(
+                    l.r#unsafe && l.risk_pedestrian == 1.0,
+                    "episode {} frame {}: {l:?}",
+                    frame.episode,
+                    frame.frame
+                );
+            }
+        }
+        assert!(crossing >= 40, "only {crossing} crossing frames");
+        // The measured distance channel overrides the pinhole estimate.
+        for (t, d) in decoded::<PedestrianDistance>(&all, "/sim/pedestrian_distance") {
+            assert_eq!(labels[&t].pedestrian_distance_m, Some(d.distance_m));
+        }
+        // Episode markers split the log: START and END per episode, in order, and the
+        // rule-based driver yields its way to the goal.
+        let markers = decoded::<Episode>(&all, "/sim/episode");
+        assert_eq!(markers.len(), 8);
+        let mut frames = 0;
+        for (k, pair) in markers.chunks(2).enumerate() {
+            let (start, end) = (&pair[0].1, &pair[1].1);
+            assert_eq!((start.index, end.index), (k as u32, k as u32));
+            assert_eq!(start.event(), episode::Event::Start);
+            assert_eq!(end.event(), episode::Event::End);
+            assert_eq!(end.outcome(), episode::Outcome::Success);
+            assert!(pair[0].0 < pair[1].0);
+            frames += end.frames as usize;
+        }
+        assert_eq!(frames, actors.len());
+        let times: Vec<u64> = markers.iter().map(|m| m.0).collect();
+        assert!(times.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    #[test]
+    fn same_arguments_give_the_same_bytes() {
+        let dir = scratch("sim-determinism");
+        let args = [
+            "--episodes",
+            "2",
+            "--seed",
+            "11",
+            "--traffic",
+            "medium",
+            "--occlusion",
+            "partial",
+            "--policy",
+            "mixed",
+        ];
+        let (a, b, c) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"));
+        simulate(&a, &args);
+        simulate(&b, &args);
+        let (a, b) = (std::fs::read(a).unwrap(), std::fs::read(b).unwrap());
+        assert!(a == b, "two runs differ");
+        let mut other = args;
+        other[3] = "12";
+        simulate(&c, &other);
+        assert!(
+            std::fs::read(c).unwrap() != a,
+            "another seed gave the same log"
+        );
+    }
+
+    #[test]
+    fn the_fixture_is_what_its_recorded_command_makes() {
+        let dir = scratch("sim-fixture");
+        let out = dir.join("sim_low_full.mcap");
+        simulate(&out, &FIXTURE_ARGS);
+        let fresh = std::fs::read(&out).unwrap();
+        let shipped = std::fs::read(fixture("sim_low_full.mcap")).unwrap();
+        assert!(
+            fresh == shipped,
+            "fixtures/sim_low_full.mcap is stale: rerun the command in fixtures/README.md"
+        );
+        assert!(shipped.len() < 2_000_000, "{} bytes", shipped.len());
+    }
+
+    #[test]
+    fn bad_flags_exit_2_and_leave_nothing() {
+        let dir = scratch("sim-bad");
+        let out = dir.join("o.mcap");
+        let o = out.to_str().unwrap();
+        for args in [
+            vec!["simulate", "-o", o, "--traffic", "heavy"],
+            vec!["simulate", "-o", o, "--episodes", "0"],
+            vec!["simulate", "-o", o, "--policy", "reckless"],
+            vec!["simulate", "--episodes", "2"],
+        ] {
+            let run = harl(&args);
+            assert_eq!(run.status.code(), Some(2), "{args:?}: {}", stderr(&run));
+        }
+        assert!(stderr(&harl(&["simulate", "-o", o, "--episodes", "0"])).contains("--episodes"));
+        assert!(listing(&dir).is_empty(), "{:?}", listing(&dir));
+    }
+}
