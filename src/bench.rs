@@ -184,7 +184,9 @@ fn bare_inference(
                         // One untimed warm-up frame each, then the timed share.
                         let warm = session.run(input).map(|_| ());
                         ready.wait();
-                        warm.and_then(|()| (0..share).try_for_each(|_| session.run(input).map(|_| ())))
+                        warm.and_then(|()| {
+                            (0..share).try_for_each(|_| session.run(input).map(|_| ()))
+                        })
                     })
             })
             .collect::<Result<_, _>>()
