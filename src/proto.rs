@@ -39,3 +39,21 @@ pub fn timestamp(ns: u64) -> prost_types::Timestamp {
         nanos: (ns % 1_000_000_000) as i32,
     }
 }
+
+/// The calibration of a distortion-free pinhole camera of `size` x `size` pixels with
+/// intrinsics `k` (row-major 3x3), as harl's simulated and synthetic logs carry it.
+pub fn pinhole_calibration(log_time: u64, size: u32, k: [f64; 9]) -> foxglove::CameraCalibration {
+    foxglove::CameraCalibration {
+        timestamp: Some(timestamp(log_time)),
+        frame_id: "camera".into(),
+        width: size,
+        height: size,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: k.to_vec(),
+        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: vec![
+            k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
+    }
+}

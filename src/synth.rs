@@ -180,19 +180,11 @@ pub fn write_log_with<W: Write + Seek>(
             data,
         )
     };
-    let calib = foxglove::CameraCalibration {
-        timestamp: Some(proto::timestamp(START_NS)),
-        frame_id: "camera".into(),
-        width: SIZE as u32,
-        height: SIZE as u32,
-        distortion_model: "plumb_bob".into(),
-        d: vec![0.0; 5],
-        k: vec![112.0, 0.0, 112.0, 0.0, 112.0, 112.0, 0.0, 0.0, 1.0],
-        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: vec![
-            112.0, 0.0, 112.0, 0.0, 0.0, 112.0, 112.0, 0.0, 0.0, 0.0, 1.0, 0.0,
-        ],
-    };
+    let calib = proto::pinhole_calibration(
+        START_NS,
+        SIZE as u32,
+        [112.0, 0.0, 112.0, 0.0, 112.0, 112.0, 0.0, 0.0, 1.0],
+    );
     put(&mut w, calibration, START_NS, &calib.encode_to_vec()).map_err(fail)?;
     let speed_at = |t: f64| 8.0 + 2.0 * (t / 5.0).sin();
     for i in 0..frames {

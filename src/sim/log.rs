@@ -201,20 +201,7 @@ impl<W: Write + Seek> SimLog<W> {
     ) -> Result<(), SimError> {
         let marker = Self::marker(info, policy, t, pb::episode::Event::Start);
         self.put(Topic::Episode, t, &marker)?;
-        let k = camera.k_row_major();
-        let calibration = foxglove::CameraCalibration {
-            timestamp: Some(proto::timestamp(t)),
-            frame_id: "camera".into(),
-            width: SIZE as u32,
-            height: SIZE as u32,
-            distortion_model: "plumb_bob".into(),
-            d: vec![0.0; 5],
-            k: k.to_vec(),
-            r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: vec![
-                k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0,
-            ],
-        };
+        let calibration = proto::pinhole_calibration(t, SIZE as u32, camera.k_row_major());
         self.put(Topic::Calibration, t, &calibration)
     }
 
