@@ -507,7 +507,7 @@ fn risk_stage(
             // The tracker sees every frame with a map, labelled or not.
             let risk = tracker.update(&map);
             if write_semantic {
-                let bytes = semantic_message(t, map).encode_to_vec();
+                let bytes = crate::proto::mono8_image(t, map.size as u32, map.data).encode_to_vec();
                 if !to_write.push(ToWrite::Semantic { log_time: t, bytes }) {
                     return report;
                 }
@@ -577,19 +577,6 @@ fn risk_stage(
     to_write.push(ToWrite::Metadata(metadata));
     to_write.flush();
     report
-}
-
-/// A map as the foxglove.RawImage harl writes on `topics.semantic_out`.
-fn semantic_message(log_time: u64, map: ClassMap) -> crate::proto::foxglove::RawImage {
-    crate::proto::foxglove::RawImage {
-        timestamp: Some(crate::proto::timestamp(log_time)),
-        frame_id: "camera".into(),
-        width: map.size as u32,
-        height: map.size as u32,
-        encoding: "mono8".into(),
-        step: map.size as u32,
-        data: map.data,
-    }
 }
 
 fn write_stage<W: Write + Seek>(

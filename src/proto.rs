@@ -57,3 +57,16 @@ pub fn pinhole_calibration(log_time: u64, size: u32, k: [f64; 9]) -> foxglove::C
         ],
     }
 }
+
+/// A square `size` x `size` mono8 image (a semantic map of class ids) from the camera.
+pub fn mono8_image(log_time: u64, size: u32, data: Vec<u8>) -> foxglove::RawImage {
+    foxglove::RawImage {
+        timestamp: Some(timestamp(log_time)),
+        frame_id: "camera".into(),
+        width: size,
+        height: size,
+        encoding: "mono8".into(),
+        step: size,
+        data,
+    }
+}

@@ -197,15 +197,7 @@ pub fn write_log_with<W: Write + Seek>(
             format: "png".into(),
         };
         put(&mut w, camera, t, &image.encode_to_vec()).map_err(fail)?;
-        let map = foxglove::RawImage {
-            timestamp: stamp,
-            frame_id: "camera".into(),
-            width: SIZE as u32,
-            height: SIZE as u32,
-            encoding: "mono8".into(),
-            step: SIZE as u32,
-            data: scene(i, shift),
-        };
+        let map = proto::mono8_image(t, SIZE as u32, scene(i, shift));
         if let Some(channel) = semantic_channel {
             put(&mut w, channel, t, &map.encode_to_vec()).map_err(fail)?;
         }

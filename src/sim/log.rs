@@ -243,15 +243,7 @@ impl<W: Write + Seek> SimLog<W> {
             format: "png".into(),
         };
         self.put(Topic::Image, t, &image)?;
-        let semantic = foxglove::RawImage {
-            timestamp: stamp,
-            frame_id: "camera".into(),
-            width: SIZE as u32,
-            height: SIZE as u32,
-            encoding: "mono8".into(),
-            step: SIZE as u32,
-            data: obs.semantic.clone(),
-        };
+        let semantic = proto::mono8_image(t, SIZE as u32, obs.semantic.clone());
         self.put(Topic::Semantic, t, &semantic)?;
         let collision = pb::Collision {
             timestamp: stamp,
