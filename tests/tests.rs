@@ -40,6 +40,13 @@ mod util {
         String::from_utf8_lossy(&out.stderr).into_owned()
     }
 
+    /// `harl label INPUT -o OUTPUT EXTRA...`, which must succeed.
+    pub fn label_ok(input: &str, output: &str, extra: &[&str]) -> Output {
+        let mut args = vec!["label", input, "-o", output];
+        args.extend_from_slice(extra);
+        run_ok(&args)
+    }
+
     pub fn run_ok(args: &[&str]) -> Output {
         let out = harl(args);
         assert!(
@@ -107,12 +114,11 @@ mod label {
     fn every_frame_gets_one_label_at_its_log_time() {
         let dir = scratch("every-frame");
         let out = dir.join("out.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-        ]);
+            &[],
+        );
         let frames: Vec<u64> = messages(&fixture("crossing.mcap"))
             .into_iter()
             .filter(|m| m.0 == "/camera/image")
@@ -132,12 +138,11 @@ mod label {
     fn designed_phases_get_the_methods_labels() {
         let dir = scratch("phases");
         let out = dir.join("out.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-        ]);
+            &[],
+        );
         let by_frame: std::collections::BTreeMap<u64, _> = labels(&out)
             .into_iter()
             .map(|(t, l)| (frame_index(t), l))
@@ -190,12 +195,11 @@ mod label {
     fn copy_through_keeps_every_input_message_byte_for_byte() {
         let dir = scratch("copy");
         let out = dir.join("out.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("variants.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-        ]);
+            &[],
+        );
         let input = messages(&fixture("variants.mcap"));
         let output: Vec<_> = messages(&out)
             .into_iter()
@@ -233,12 +237,11 @@ mod label {
     fn variants_skip_frames_without_a_map_or_speed_and_say_why() {
         let dir = scratch("variants");
         let out = dir.join("out.mcap");
-        let run = run_ok(&[
-            "label",
+        let run = label_ok(
             fixture("variants.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-        ]);
+            &[],
+        );
         let err = stderr(&run);
         assert!(err.contains("labelled 17 of 20 frames"), "{err}");
         assert!(err.contains("skipped 1: no semantic map"), "{err}");
@@ -261,13 +264,11 @@ mod label {
     fn sidecar_holds_only_harl_channels() {
         let dir = scratch("sidecar");
         let out = dir.join("labels.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-            "--sidecar",
-        ]);
+            &["--sidecar"],
+        );
         let topics: std::collections::BTreeSet<String> =
             messages(&out).into_iter().map(|m| m.0).collect();
         assert_eq!(
@@ -282,18 +283,12 @@ mod label {
         let dir = scratch("relabel");
         let once = dir.join("once.mcap");
         let twice = dir.join("twice.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             once.to_str().unwrap(),
-        ]);
-        run_ok(&[
-            "label",
-            once.to_str().unwrap(),
-            "-o",
-            twice.to_str().unwrap(),
-        ]);
+            &[],
+        );
+        label_ok(once.to_str().unwrap(), twice.to_str().unwrap(), &[]);
         let a: Vec<_> = labels(&once)
             .into_iter()
             .map(|(t, l)| (t, l.reward))
@@ -310,12 +305,11 @@ mod label {
         let dir = scratch("pipe");
         let piped = dir.join("piped.mcap");
         let file = dir.join("file.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             file.to_str().unwrap(),
-        ]);
+            &[],
+        );
         let status = std::process::Command::new("sh")
             .arg("-c")
             .arg(format!(
@@ -345,14 +339,11 @@ mod label {
         let log = dir.join("synth.mcap");
         let out = dir.join("out.mcap");
         run_ok(&["synth", "-o", log.to_str().unwrap(), "--frames", "200"]);
-        run_ok(&[
-            "label",
+        label_ok(
             log.to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-            "--threads",
-            "1",
-        ]);
+            &["--threads", "1"],
+        );
         let l = labels(&out);
         assert_eq!(l.len(), 200);
         // Frames 100..=129 put the pedestrian on the road in front of the van.
@@ -429,20 +420,16 @@ mod config {
         let cfg = dir.join("harl.toml");
         std::fs::write(&cfg, "[risk]\nhistory_lookback = 3\n").expect("write");
         let (a, b) = (dir.join("a.mcap"), dir.join("b.mcap"));
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             a.to_str().unwrap(),
-        ]);
-        run_ok(&[
-            "label",
+            &[],
+        );
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             b.to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-        ]);
+            &["--config", cfg.to_str().unwrap()],
+        );
         // A pedestrian blob exists exactly where F_p > 0; with lookback 3 the history
         // fires on a frame without one when any of the 3 before had one.
         let seen: Vec<bool> = labels(&a)
@@ -488,12 +475,11 @@ mod inspect {
     fn table_and_json_of_a_labelled_log() {
         let dir = scratch("inspect");
         let out = dir.join("out.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-        ]);
+            &[],
+        );
         let table =
             String::from_utf8(run_ok(&["inspect", out.to_str().unwrap()]).stdout).expect("utf8");
         for needle in [
@@ -896,12 +882,7 @@ mod import_a2d2 {
         let dir = scratch("a2d2-e2e");
         let (log, labelled) = (dir.join("a2d2.mcap"), dir.join("labelled.mcap"));
         import_ok(&root(), &log, &["--sequence", SEQ]);
-        run_ok(&[
-            "label",
-            log.to_str().unwrap(),
-            "-o",
-            labelled.to_str().unwrap(),
-        ]);
+        label_ok(log.to_str().unwrap(), labelled.to_str().unwrap(), &[]);
         let l = labels(&labelled);
         assert_eq!(l.len(), 6, "every frame labelled");
         for (i, (t, _)) in l.iter().enumerate() {
@@ -1105,12 +1086,7 @@ mod import_a2d2 {
             &log,
             &["--sequence", SEQ, "--class-map", map.to_str().unwrap()],
         );
-        run_ok(&[
-            "label",
-            log.to_str().unwrap(),
-            "-o",
-            labelled.to_str().unwrap(),
-        ]);
+        label_ok(log.to_str().unwrap(), labelled.to_str().unwrap(), &[]);
         assert_eq!(labels(&labelled)[4].1.risk_crossing, 0.5);
         assert_eq!(metadata(&log)["class_map_source"], map.to_str().unwrap());
         // A broken table is a usage error naming the entry.
@@ -1426,17 +1402,17 @@ mod model {
         let run = harl(&["label", log.to_str().unwrap(), "-o", out.to_str().unwrap()]);
         assert_eq!(run.status.code(), Some(3));
         assert!(stderr(&run).contains("give --model"), "{}", stderr(&run));
-        run_ok(&[
-            "label",
+        label_ok(
             log.to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-            "--model",
-            &model("unet_tiny.onnx"),
-            "--write-semantic",
-            "--threads",
-            "2",
-        ]);
+            &[
+                "--model",
+                &model("unet_tiny.onnx"),
+                "--write-semantic",
+                "--threads",
+                "2",
+            ],
+        );
         let l = labels(&out);
         assert_eq!(l.len(), 30);
         let maps: Vec<_> = messages(&out)
@@ -1488,23 +1464,16 @@ mod model {
         let (a, b, c) = (dir.join("a.mcap"), dir.join("b.mcap"), dir.join("c.mcap"));
         let input = fixture("crossing.mcap");
         run_ok(&["label", input.to_str().unwrap(), "-o", a.to_str().unwrap()]);
-        run_ok(&[
-            "label",
+        label_ok(
             input.to_str().unwrap(),
-            "-o",
             b.to_str().unwrap(),
-            "--model",
-            &model("unet_tiny.onnx"),
-        ]);
-        run_ok(&[
-            "label",
+            &["--model", &model("unet_tiny.onnx")],
+        );
+        label_ok(
             input.to_str().unwrap(),
-            "-o",
             c.to_str().unwrap(),
-            "--model",
-            &model("unet_tiny.onnx"),
-            "--prefer-model",
-        ]);
+            &["--model", &model("unet_tiny.onnx"), "--prefer-model"],
+        );
         let unsafe_of = |p: &std::path::Path| {
             labels(p)
                 .iter()
@@ -1566,17 +1535,17 @@ mod model {
         )
         .expect("write");
         let out = dir.join("out.mcap");
-        run_ok(&[
-            "label",
+        label_ok(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-            "--model",
-            &model("bad_classes21.onnx"),
-            "--prefer-model",
-            "--config",
-            cfg.to_str().unwrap(),
-        ]);
+            &[
+                "--model",
+                &model("bad_classes21.onnx"),
+                "--prefer-model",
+                "--config",
+                cfg.to_str().unwrap(),
+            ],
+        );
         assert_eq!(labels(&out).len(), 80);
     }
 
@@ -1593,19 +1562,19 @@ mod model {
         let log = unlabelled_log(&dir);
         let maps = |engine: &str| {
             let out = dir.join(format!("{engine}.mcap"));
-            run_ok(&[
-                "label",
+            label_ok(
                 log.to_str().unwrap(),
-                "-o",
                 out.to_str().unwrap(),
-                "--model",
-                &model("unet_tiny.onnx"),
-                "--engine",
-                engine,
-                "--ort-lib",
-                lib.to_str().unwrap(),
-                "--write-semantic",
-            ]);
+                &[
+                    "--model",
+                    &model("unet_tiny.onnx"),
+                    "--engine",
+                    engine,
+                    "--ort-lib",
+                    lib.to_str().unwrap(),
+                    "--write-semantic",
+                ],
+            );
             messages(&out)
                 .into_iter()
                 .filter(|m| m.0 == "/harl/semantic")
