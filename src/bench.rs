@@ -34,8 +34,9 @@ pub fn peak_rss_bytes() -> Option<u64> {
     Some(kb * 1024)
 }
 
-/// The run summary `harl label --summary-json` writes.
-pub fn report_json(report: &Report, seconds: f64) -> String {
+/// The run summary `harl label --summary-json` writes; `model_load_s` is the time
+/// spent loading and optimising the model (part of `seconds`).
+pub fn report_json(report: &Report, seconds: f64, model_load_s: Option<f64>) -> String {
     let value = serde_json::json!({
         "frames": report.frames,
         "labelled": report.labelled,
@@ -49,6 +50,7 @@ pub fn report_json(report: &Report, seconds: f64) -> String {
         "reward_mean": if report.labelled > 0 { report.reward_sum / report.labelled as f64 } else { 0.0 },
         "seconds": seconds,
         "frames_per_s": report.frames as f64 / seconds.max(1e-9),
+        "model_load_seconds": model_load_s,
         "peak_rss_bytes": peak_rss_bytes(),
     });
     format!("{value}\n")
@@ -160,12 +162,13 @@ fn measure_peer(args: &BenchArgs, log: &Path) -> Option<Measure> {
     best
 }
 
-/// Bare inference: `workers` threads, each with its own session, `frames` in all.
+/// Bare inference: `workers` threads, each with its own session, `runs` runs of `input`
+/// in all (after one untimed run each); returns runs per second.
 fn bare_inference(
     engine: &dyn crate::segment::engine::Engine,
     input: &[f32],
     workers: usize,
-    frames: usize,
+    runs: usize,
 ) -> Result<f64, Error> {
     let sessions = (0..workers)
         .map(|_| engine.session())
@@ -176,16 +179,15 @@ fn bare_inference(
             .into_iter()
             .enumerate()
             .map(|(i, mut session)| {
-                let share = frames / workers + usize::from(i < frames % workers);
+                let share = runs / workers + usize::from(i < runs % workers);
                 let ready = &ready;
                 std::thread::Builder::new()
                     .name(format!("harl-bench-{i}"))
                     .spawn_scoped(scope, move || {
-                        // One untimed warm-up frame each, then the timed share.
-                        let warm = session.run(input).map(|_| ());
+                        let warm = session.run(input, &mut |_| ());
                         ready.wait();
                         warm.and_then(|()| {
-                            (0..share).try_for_each(|_| session.run(input).map(|_| ()))
+                            (0..share).try_for_each(|_| session.run(input, &mut |_| ()))
                         })
                     })
             })
@@ -200,16 +202,18 @@ fn bare_inference(
         }
         Ok::<f64, Error>(start.elapsed().as_secs_f64())
     })?;
-    Ok(frames as f64 / seconds)
+    Ok(runs as f64 / seconds)
 }
 
+/// `harl label --model` end to end, in its own process; `load_s` is the model loading
+/// part of the wall time.
 fn label_with_model(
     log: &Path,
     out: &Path,
     model: &Path,
     engine: &str,
     threads: usize,
-) -> Result<Measure, Error> {
+) -> Result<(Measure, f64), Error> {
     let exe = std::env::current_exe()
         .map_err(|e| Error::Usage(format!("cannot find harl itself: {e}")))?;
     let json = out.with_extension("summary.json");
@@ -238,18 +242,27 @@ fn label_with_model(
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap_or_default())
             .unwrap_or_default();
-    Ok(Measure {
-        frames: v["frames"].as_u64().unwrap_or(0),
-        fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
-        rss_mib: v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1 << 20) as f64,
-    })
+    Ok((
+        Measure {
+            frames: v["frames"].as_u64().unwrap_or(0),
+            fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
+            rss_mib: v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1 << 20) as f64,
+        },
+        v["model_load_seconds"].as_f64().unwrap_or(0.0),
+    ))
 }
 
-fn python_json(args: &BenchArgs, script_args: &[&std::ffi::OsStr]) -> Option<serde_json::Value> {
+/// Runs `tools/ort_peer.py` with `script_args` (and `envs`); its last stdout line as JSON.
+fn python_json(
+    args: &BenchArgs,
+    script_args: &[&std::ffi::OsStr],
+    envs: &[(&str, String)],
+) -> Option<serde_json::Value> {
     let script = args.peer.with_file_name("ort_peer.py");
     let out = Command::new(&args.python)
         .arg(&script)
         .args(script_args)
+        .envs(envs.iter().map(|(k, v)| (k, v)))
         .output()
         .ok()?;
     if !out.status.success() {
@@ -264,9 +277,34 @@ fn python_json(args: &BenchArgs, script_args: &[&std::ffi::OsStr]) -> Option<ser
     serde_json::from_str(text.lines().last().unwrap_or("")).ok()
 }
 
+/// One line of the model table.
+fn row(what: &str, fps: f64, note: &str) {
+    println!("{what:<52} {fps:>9.2}   {note}");
+}
+
+/// One end-to-end run: frames/s over the wall time, and over the time after the model
+/// was loaded, each against `bare`.
+fn e2e_row(what: &str, (m, load_s): (Measure, f64), bare: f64) -> f64 {
+    let wall = m.frames as f64 / m.fps.max(1e-9);
+    let after = m.frames as f64 / (wall - load_s).max(1e-9);
+    row(
+        what,
+        m.fps,
+        &format!(
+            "{:.0}% of bare; {after:.2} ({:.0}%) after the {load_s:.2} s model load; peak {:.0} MiB",
+            100.0 * m.fps / bare,
+            100.0 * after / bare,
+            m.rss_mib
+        ),
+    );
+    m.fps
+}
+
 /// Model labelling end to end next to bare inference (tract, onnxruntime) on the same
-/// ONNX file and thread count, and the argmax agreement with onnxruntime.
+/// ONNX file and thread count, tract's other ways of threading and batching, the
+/// argmax agreement with onnxruntime, and the machine's float32 ceiling.
 fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
+    use crate::segment::engine::{EngineKind, load};
     let threads = args
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
@@ -288,86 +326,141 @@ fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
         };
         crate::segment::preprocess::normalised_input(&grey, 224, &config.model)
     };
+    let t = threads.to_string();
+    let blas = [
+        ("OPENBLAS_NUM_THREADS", t.clone()),
+        ("OMP_NUM_THREADS", t.clone()),
+    ];
+    let cost = python_json(args, &["cost".as_ref(), model.as_os_str()], &blas);
+    let gflop = cost
+        .as_ref()
+        .and_then(|c| c["gflop_per_frame"].as_f64())
+        .unwrap_or(0.0);
     println!(
-        "model {} on {} frames of 224x224, {threads} threads",
+        "model {} ({} parameters, {gflop:.2} GFLOP a frame), {frames} frames of 224x224, {threads} threads",
         model.display(),
-        frames
+        cost.as_ref()
+            .and_then(|c| c["parameters"].as_u64())
+            .map_or("?".into(), |p| p.to_string()),
     );
-    println!("{:<44} {:>10}", "", "frames/s");
-    let (tract, _) = crate::segment::engine::load(
-        crate::segment::engine::EngineKind::Tract,
-        model,
-        &config,
-        None,
-    )?;
+    println!("{:<52} {:>9}", "", "frames/s");
+    let (tract, _) = load(EngineKind::Tract, model, &config, None)?;
     let bare = bare_inference(tract.as_ref(), &input, threads, frames as usize)?;
-    println!("{:<44} {:>10.2}", "tract, bare inference", bare);
-    let out = args.dir.join("model-tract.mcap");
-    let e2e = label_with_model(&log, &out, model, "tract", threads)?;
-    println!(
-        "{:<44} {:>10.2}   ({:.0}% of bare, peak {:.0} MiB)",
-        "harl label --engine tract (end to end)",
-        e2e.fps,
-        100.0 * e2e.fps / bare,
-        e2e.rss_mib
+    row(
+        &format!("tract bare, {threads} single-threaded states, batch 1"),
+        bare,
+        "",
     );
+    #[cfg(feature = "tract-multithread")]
+    {
+        crate::segment::tract::set_matmul_threads(threads);
+        let one = bare_inference(tract.as_ref(), &input, 1, frames as usize);
+        crate::segment::tract::set_matmul_threads(1);
+        row(
+            &format!("tract bare, 1 state, {threads}-thread matmul, batch 1"),
+            one?,
+            "",
+        );
+    }
+    #[cfg(not(feature = "tract-multithread"))]
+    println!("(tract's multithreaded matmul: build with --features tract-multithread)");
+    let bytes = std::fs::read(model).map_err(|e| Error::Usage(e.to_string()))?;
+    for batch in [2usize, 4] {
+        let engine =
+            crate::segment::tract::TractEngine::load_batched(model, &bytes, &config, batch)?;
+        let many = input.repeat(batch);
+        let runs = (frames as usize / batch).max(threads);
+        let fps = batch as f64 * bare_inference(&engine, &many, threads, runs)?;
+        row(
+            &format!("tract bare, {threads} single-threaded states, batch {batch}"),
+            fps,
+            "",
+        );
+    }
+    let out = args.dir.join("model-tract.mcap");
+    let tract_e2e = e2e_row(
+        "harl label --engine tract (end to end)",
+        label_with_model(&log, &out, model, "tract", threads)?,
+        bare,
+    );
+    let mut best = tract_e2e;
+    let mut labelled = vec![("tract", out)];
     if cfg!(feature = "onnxruntime") && std::env::var_os("ORT_DYLIB_PATH").is_some() {
-        let (ort, _) = crate::segment::engine::load(
-            crate::segment::engine::EngineKind::Onnxruntime,
-            model,
-            &config,
-            None,
-        )?;
+        let (ort, _) = load(EngineKind::Onnxruntime, model, &config, None)?;
         let bare = bare_inference(ort.as_ref(), &input, threads, frames as usize)?;
-        println!(
-            "{:<44} {:>10.2}",
-            "onnxruntime via harl, bare inference", bare
+        row(
+            &format!("onnxruntime via harl bare, {threads} one-thread sessions"),
+            bare,
+            "",
         );
         let out = args.dir.join("model-ort.mcap");
-        let e2e = label_with_model(&log, &out, model, "onnxruntime", threads)?;
-        println!(
-            "{:<44} {:>10.2}",
-            "harl label --engine onnxruntime (end to end)", e2e.fps
-        );
+        best = best.max(e2e_row(
+            "harl label --engine onnxruntime (end to end)",
+            label_with_model(&log, &out, model, "onnxruntime", threads)?,
+            bare,
+        ));
+        labelled.push(("onnxruntime", out));
     } else {
         println!("(onnxruntime engine: build with --features onnxruntime and set ORT_DYLIB_PATH)");
     }
-    let t = threads.to_string();
     let n = frames.to_string();
-    let py = python_json(
-        args,
-        &[
-            "bench".as_ref(),
-            model.as_os_str(),
-            "--threads".as_ref(),
-            t.as_ref(),
-            "--frames".as_ref(),
-            n.as_ref(),
-        ],
-    );
-    if let Some(v) = py {
+    for sessions in [1, threads] {
+        let k = sessions.to_string();
+        let py = python_json(
+            args,
+            &[
+                "bench".as_ref(),
+                model.as_os_str(),
+                "--threads".as_ref(),
+                t.as_ref(),
+                "--frames".as_ref(),
+                n.as_ref(),
+                "--sessions".as_ref(),
+                k.as_ref(),
+            ],
+            &[],
+        );
+        if let Some(v) = py {
+            let what = if sessions == 1 {
+                format!("onnxruntime (Python) bare, 1 session of {threads} threads")
+            } else {
+                format!("onnxruntime (Python) bare, {sessions} one-thread sessions")
+            };
+            row(&what, v["frames_per_s"].as_f64().unwrap_or(0.0), "");
+        }
+        if threads == 1 {
+            break;
+        }
+    }
+    for (engine, out) in &labelled {
+        let agree = python_json(
+            args,
+            &[
+                "agree".as_ref(),
+                model.as_os_str(),
+                log.as_os_str(),
+                out.as_os_str(),
+            ],
+            &[],
+        );
+        if let Some(v) = agree {
+            println!(
+                "argmax agreement, harl ({engine}) vs onnxruntime: {:.5} of {} pixels",
+                v["agreement"].as_f64().unwrap_or(0.0),
+                v["pixels"].as_u64().unwrap_or(0)
+            );
+        }
+    }
+    if let Some(gemm) = cost.as_ref().and_then(|c| c["gemm_gflop_per_s"].as_f64()) {
         println!(
-            "{:<44} {:>10.2}",
-            "onnxruntime (Python), bare inference",
-            v["frames_per_s"].as_f64().unwrap_or(0.0)
+            "float32 ceiling: numpy's best matrix product on {threads} threads {gemm:.1} GFLOP/s = {:.2} frames/s of this model",
+            gemm / gflop.max(1e-9)
         );
     }
-    let agree = python_json(
-        args,
-        &[
-            "agree".as_ref(),
-            model.as_os_str(),
-            log.as_os_str(),
-            out.as_os_str(),
-        ],
+    println!(
+        "best end to end {best:.2} frames/s = {:.2}x the paper's ~12 frames/s (22,101 frames in half an hour on a GPU)",
+        best / 12.0
     );
-    if let Some(v) = agree {
-        println!(
-            "{:<44} {:>10.5}",
-            "argmax agreement, harl (tract) vs onnxruntime",
-            v["agreement"].as_f64().unwrap_or(0.0)
-        );
-    }
     Ok(())
 }
 

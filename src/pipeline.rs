@@ -414,19 +414,25 @@ fn model_stage(
     tx: Sender<Vec<Segmented>>,
 ) -> Result<(), Error> {
     let workers = model.workers.max(1);
-    let sessions = (0..workers)
-        .map(|_| model.engine.session())
-        .collect::<Result<Vec<_>, _>>()?;
     let (job_tx, job_rx) = std::sync::mpsc::sync_channel::<(u64, AlignedFrame)>(2 * workers);
-    let job_rx = Mutex::new(job_rx);
+    // Shared by the workers only: when the last one stops, sending fails.
+    let job_rx = Arc::new(Mutex::new(job_rx));
     let (done_tx, done_rx) =
         std::sync::mpsc::sync_channel::<(u64, Result<Segmented, Error>)>(2 * workers);
     std::thread::scope(|scope| -> Result<(), Error> {
-        for (i, mut session) in sessions.into_iter().enumerate() {
-            let (job_rx, done_tx) = (&job_rx, done_tx.clone());
+        for i in 0..workers {
+            let (job_rx, done_tx) = (Arc::clone(&job_rx), done_tx.clone());
             std::thread::Builder::new()
                 .name(format!("harl-infer-{i}"))
                 .spawn_scoped(scope, move || {
+                    // Each worker opens its own session, all at once.
+                    let mut session = match model.engine.session() {
+                        Ok(s) => s,
+                        Err(e) => {
+                            let _ = done_tx.send((0, Err(e.into())));
+                            return;
+                        }
+                    };
                     loop {
                         let job = match job_rx.lock() {
                             Ok(rx) => rx.recv(),
@@ -442,6 +448,7 @@ fn model_stage(
                 })
                 .map_err(|e| Error::Usage(format!("cannot start an inference thread: {e}")))?;
         }
+        drop(job_rx);
         drop(done_tx);
         let collector = std::thread::Builder::new()
             .name("harl-reorder".into())

@@ -28,12 +28,16 @@ mod util {
         dir
     }
 
+    /// Runs harl; a run that hangs is killed after five minutes and fails the test.
     pub fn harl(args: &[&str]) -> Output {
-        Command::new(env!("CARGO_BIN_EXE_harl"))
+        let out = Command::new("timeout")
+            .args(["--kill-after=10", "300", env!("CARGO_BIN_EXE_harl")])
             .args(args)
             .stdin(Stdio::null())
             .output()
-            .expect("run harl")
+            .expect("run harl");
+        assert_ne!(out.status.code(), Some(124), "harl {args:?} hung");
+        out
     }
 
     pub fn stderr(out: &Output) -> String {
@@ -1523,6 +1527,36 @@ mod model {
             assert_eq!(err.lines().count(), 1, "{err}");
         }
         assert!(listing(&dir).is_empty());
+    }
+
+    #[test]
+    fn a_corrupt_camera_frame_stops_a_model_run_with_exit_3() {
+        // Frame 5 of 40 is a png cut off halfway: more frames follow than the
+        // workers' queues hold, so the run must stop cleanly, not wait forever.
+        let dir = scratch("model-corrupt");
+        let out = dir.join("out.mcap");
+        let input = fixture("bad/corrupt_camera.mcap");
+        for threads in ["1", "2"] {
+            let run = harl(&[
+                "label",
+                input.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--model",
+                &model("unet_tiny.onnx"),
+                "--prefer-model",
+                "--threads",
+                threads,
+            ]);
+            let err = stderr(&run);
+            assert_eq!(run.status.code(), Some(3), "{err}");
+            assert!(
+                err.contains("corrupt_camera.mcap") && err.contains("/camera/image"),
+                "{err}"
+            );
+            assert_eq!(err.lines().count(), 1, "{err}");
+            assert!(listing(&dir).is_empty(), "nothing left behind");
+        }
     }
 
     #[test]

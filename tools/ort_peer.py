@@ -1,15 +1,20 @@
 #!/usr/bin/env python3
 """onnxruntime beside harl: bare inference speed, and argmax agreement with harl's maps.
 
-    python3 tools/ort_peer.py bench MODEL.onnx [--threads N] [--frames N]
-        one onnxruntime session with N intra-op threads, batch 1, on a fixed input;
-        prints {"frames_per_s": ...} as JSON.
+    python3 tools/ort_peer.py bench MODEL.onnx [--threads N] [--frames N] [--sessions K]
+        one onnxruntime session with N intra-op threads, batch 1, on a fixed input
+        (--sessions K: K sessions of N / K threads side by side); prints
+        {"frames_per_s": ...} as JSON.
     python3 tools/ort_peer.py agree MODEL.onnx IN.mcap LABELLED.mcap [--min 0.999]
         preprocesses IN's camera frames as harl documents (BT.601 luma rounded to 8 bits,
         bilinear resize with half-pixel centres, x / 255, (x - 0.449) / 0.226), runs
         onnxruntime, and compares the per-pixel argmax with the /harl/semantic maps harl
         wrote (`harl label --model MODEL --prefer-model --write-semantic`). Exits 1 when
         less than --min of the pixels agree.
+    OPENBLAS_NUM_THREADS=N python3 tools/ort_peer.py cost MODEL.onnx
+        the model's parameters and multiply-adds a frame (Conv nodes, from ONNX shape
+        inference), and the best float32 matrix product numpy (OpenBLAS) reaches on this
+        machine with N threads: a practical ceiling on what any CPU runtime can do.
 """
 
 import argparse
@@ -73,16 +78,28 @@ def preprocess(msg):
 
 
 def bench(args):
-    s = session(args.model, args.threads)
+    """--sessions K: K Python threads, each with its own session of threads / K
+    intra-op threads (onnxruntime releases the GIL while it runs)."""
+    import threading
+
+    k = max(1, args.sessions)
+    sessions = [session(args.model, max(1, args.threads // k)) for _ in range(k)]
     x = np.random.default_rng(0).normal(size=(1, 1, SIZE, SIZE)).astype(np.float32)
-    name = s.get_inputs()[0].name
-    for _ in range(2):
-        s.run(None, {name: x})
+    name = sessions[0].get_inputs()[0].name
+    for s in sessions:
+        for _ in range(2):
+            s.run(None, {name: x})
+    shares = [args.frames // k + (i < args.frames % k) for i in range(k)]
+    workers = [threading.Thread(target=lambda s=s, n=n: [s.run(None, {name: x}) for _ in range(n)])
+               for s, n in zip(sessions, shares)]
     t = time.perf_counter()
-    for _ in range(args.frames):
-        s.run(None, {name: x})
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
     dt = time.perf_counter() - t
-    print(json.dumps({"frames": args.frames, "threads": args.threads, "seconds": dt, "frames_per_s": args.frames / dt}))
+    print(json.dumps({"frames": args.frames, "threads": args.threads, "sessions": k,
+                      "seconds": dt, "frames_per_s": args.frames / dt}))
 
 
 def decoded(path, topic):
@@ -113,6 +130,40 @@ def agree(args):
         sys.exit(f"agree: only {share:.5f} of pixels agree (at least {args.min} expected)")
 
 
+def cost(args):
+    import onnx
+    from onnx import numpy_helper, shape_inference
+
+    model = shape_inference.infer_shapes(onnx.load(args.model))
+    g = model.graph
+    init = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+    shapes = {}
+    for v in list(g.value_info) + list(g.output) + list(g.input):
+        shapes[v.name] = [d.dim_value or 1 for d in v.type.tensor_type.shape.dim]  # batch 1
+    macs = 0
+    for n in g.node:
+        if n.op_type != "Conv":
+            continue
+        w = init[n.input[1]]  # [out, in / groups, kh, kw]
+        out = shapes[n.output[0]]
+        macs += int(np.prod(out[1:])) * int(np.prod(w.shape[1:]))
+    params = sum(int(v.size) for v in init.values())
+    n = 2048
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((n, n), dtype=np.float32)
+    b = rng.standard_normal((n, n), dtype=np.float32)
+    a @ b
+    best = float("inf")
+    for _ in range(5):
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    gemm = 2 * n**3 / best / 1e9
+    print(json.dumps({"parameters": params, "gmacs_per_frame": macs / 1e9,
+                      "gflop_per_frame": 2 * macs / 1e9, "gemm_gflop_per_s": gemm,
+                      "frames_per_s_at_gemm_speed": gemm / (2 * macs / 1e9)}))
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -120,14 +171,17 @@ def main():
     b.add_argument("model")
     b.add_argument("--threads", type=int, default=os.cpu_count())
     b.add_argument("--frames", type=int, default=30)
+    b.add_argument("--sessions", type=int, default=1)
     a = sub.add_parser("agree")
     a.add_argument("model")
     a.add_argument("input")
     a.add_argument("labelled")
     a.add_argument("--threads", type=int, default=os.cpu_count())
     a.add_argument("--min", type=float, default=0.999)
+    c = sub.add_parser("cost")
+    c.add_argument("model")
     args = p.parse_args()
-    bench(args) if args.cmd == "bench" else agree(args)
+    {"bench": bench, "agree": agree, "cost": cost}[args.cmd](args)
 
 
 if __name__ == "__main__":

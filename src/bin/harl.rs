@@ -210,11 +210,14 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         None => Arc::new(Quiet),
     };
     let write_options = harl::bench::write_options(&config, threads);
+    let mut model_load_s = None;
     let source = match &args.model {
         None => harl::segment::Source::GroundTruth,
         Some(path) => {
+            let loading = Instant::now();
             let (engine, file) =
                 harl::segment::engine::load(args.engine, path, &config, args.ort_lib.as_deref())?;
+            model_load_s = Some(loading.elapsed().as_secs_f64());
             harl::segment::Source::Model(harl::segment::ModelSource {
                 engine: Arc::from(engine),
                 workers: threads,
@@ -249,7 +252,7 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         eprintln!("{}", summary_line(&report, &name, seconds));
     }
     if let Some(path) = &args.summary_json {
-        let json = harl::bench::report_json(&report, seconds);
+        let json = harl::bench::report_json(&report, seconds, model_load_s);
         std::fs::write(path, json).map_err(|e| Error::Write {
             file: path.display().to_string(),
             message: e.to_string(),

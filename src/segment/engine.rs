@@ -38,9 +38,16 @@ pub trait Engine: Send + Sync {
 
 /// One worker's inference state.
 pub trait Session: Send {
-    /// Runs one frame: `input` is [1, 1, S, S] normalised grey; returns the
-    /// [classes, S, S] logits.
-    fn run(&mut self, input: &[f32]) -> Result<Vec<f32>, String>;
+    /// Runs one frame: `input` is [1, 1, S, S] normalised grey; `sink` reads the
+    /// [classes, S, S] logits where the engine left them (no copy).
+    fn run(&mut self, input: &[f32], sink: &mut dyn FnMut(&[f32])) -> Result<(), String>;
+
+    /// Runs one frame and returns a copy of its logits (for probabilities).
+    fn logits(&mut self, input: &[f32]) -> Result<Vec<f32>, String> {
+        let mut out = Vec::new();
+        self.run(input, &mut |l| out.extend_from_slice(l))?;
+        Ok(out)
+    }
 }
 
 /// The engines harl can be built with.

@@ -24,20 +24,26 @@ pub fn segment(
     let grey = to_grey(image, config.model.luma).map_err(FrameError::Image)?;
     let size = config.model.input_size as usize;
     let input = normalised_input(&grey, size, &config.model);
-    let logits = session.run(&input).map_err(FrameError::Inference)?;
     let classes = config.classes.count as usize;
-    if logits.len() != classes * size * size {
-        return Err(FrameError::Inference(format!(
-            "expected {} logits, found {}",
-            classes * size * size,
-            logits.len()
-        )));
-    }
-    Ok(argmax_map(
-        &logits,
-        classes,
-        size,
-        size,
-        config.classes.map_size as usize,
-    ))
+    let mut map = Err(FrameError::Inference("the model returned no output".into()));
+    session
+        .run(&input, &mut |logits| {
+            map = if logits.len() == classes * size * size {
+                Ok(argmax_map(
+                    logits,
+                    classes,
+                    size,
+                    size,
+                    config.classes.map_size as usize,
+                ))
+            } else {
+                Err(FrameError::Inference(format!(
+                    "expected {} logits, found {}",
+                    classes * size * size,
+                    logits.len()
+                )))
+            };
+        })
+        .map_err(FrameError::Inference)?;
+    map
 }

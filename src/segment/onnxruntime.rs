@@ -59,12 +59,24 @@ mod with_ort {
         Ok(built)
     }
 
-    /// A model checked and held as bytes; each session builds its own onnxruntime session.
+    /// A model checked and held as bytes; each session builds its own onnxruntime session
+    /// (the one built to check the model goes to the first worker).
     pub struct OrtEngine {
         env: ort::environment::Environment,
         bytes: Vec<u8>,
         input: [usize; 4],
         input_name: String,
+        spare: Mutex<Option<ort::session::Session>>,
+    }
+
+    /// The dimensions a model declares (negative: dynamic), where it declares a tensor.
+    fn declared(dtype: &ort::value::ValueType) -> Option<Vec<i64>> {
+        dtype.tensor_shape().map(|s| s.to_vec())
+    }
+
+    /// `found` fits `want` where the model declares a dimension (negative: dynamic).
+    fn fits(found: &[i64], want: &[i64]) -> bool {
+        found.len() == want.len() && found.iter().zip(want).all(|(f, w)| f == w || *f < 0)
     }
 
     /// Loads and checks a model with onnxruntime.
@@ -74,51 +86,66 @@ mod with_ort {
         config: &Config,
         library: Option<&Path>,
     ) -> Result<Box<dyn Engine>, ModelError> {
-        let env = init(library).map_err(|m| ModelError::new(path, m))?;
+        let err = |m: String| ModelError::new(path, m);
+        let env = init(library).map_err(&err)?;
         let (input, classes) = expected_shapes(config);
-        let engine = OrtEngine {
+        let mut engine = OrtEngine {
             env,
             bytes: bytes.to_vec(),
             input,
             input_name: String::new(),
+            spare: Mutex::new(None),
         };
-        let session = engine.build().map_err(|m| ModelError::new(path, m))?;
-        let inputs = session.inputs();
-        let outputs = session.outputs();
+        let session = engine.build().map_err(&err)?;
+        let (inputs, outputs) = (session.inputs(), session.outputs());
         if inputs.len() != 1 || outputs.len() != 1 {
-            return Err(ModelError::new(
-                path,
-                format!(
-                    "expected one input and one output, found {} and {}",
-                    inputs.len(),
-                    outputs.len()
-                ),
-            ));
+            return Err(err(format!(
+                "expected one input and one output, found {} and {}",
+                inputs.len(),
+                outputs.len()
+            )));
         }
-        let input_name = inputs[0].name().to_string();
-        let mut engine = OrtEngine {
-            input_name,
-            ..engine
-        };
-        // Run one frame to check the output shape.
+        let want_in = [1, 1, input[2] as i64, input[3] as i64];
+        if let Some(found) = declared(inputs[0].dtype())
+            && !fits(&found, &want_in)
+        {
+            return Err(err(format!(
+                "expected input [N, 1, {}, {}], found {found:?}",
+                input[2], input[3]
+            )));
+        }
+        engine.input_name = inputs[0].name().to_string();
+        let want = vec![1, classes as i64, input[2] as i64, input[3] as i64];
+        let static_out = declared(outputs[0].dtype()).filter(|d| d.iter().skip(1).all(|&x| x >= 0));
         let mut s = OrtSession {
             session,
             input,
             input_name: engine.input_name.clone(),
         };
-        let probe = vec![0.0f32; input.iter().product()];
-        let (shape, _) = s.run_shaped(&probe).map_err(|m| ModelError::new(path, m))?;
-        let want = vec![1, classes as i64, input[2] as i64, input[3] as i64];
+        let shape = match static_out {
+            // Declared: compare without running (batch taken as 1).
+            Some(mut d) => {
+                if let Some(b) = d.first_mut() {
+                    *b = 1;
+                }
+                d
+            }
+            // Dynamic class or spatial dimensions: run one frame to see them.
+            None => {
+                let probe = vec![0.0f32; input.iter().product()];
+                let mut shape = Vec::new();
+                s.run_with(&probe, &mut |found, _| shape = found.to_vec())
+                    .map_err(&err)?;
+                shape
+            }
+        };
         if shape != want {
-            return Err(ModelError::new(
-                path,
-                format!(
-                    "expected output [N, {classes}, {}, {}], found {shape:?}",
-                    input[2], input[3]
-                ),
-            ));
+            return Err(err(format!(
+                "expected output [N, {classes}, {}, {}], found {shape:?}",
+                input[2], input[3]
+            )));
         }
-        engine.input = input;
+        engine.spare = Mutex::new(Some(s.session));
         Ok(Box::new(engine))
     }
 
@@ -141,10 +168,14 @@ mod with_ort {
         }
 
         fn session(&self) -> Result<Box<dyn Session>, ModelError> {
-            let session = self.build().map_err(|message| ModelError {
-                file: "model".into(),
-                message,
-            })?;
+            let spare = self.spare.lock().ok().and_then(|mut s| s.take());
+            let session = match spare {
+                Some(s) => s,
+                None => self.build().map_err(|message| ModelError {
+                    file: "model".into(),
+                    message,
+                })?,
+            };
             Ok(Box::new(OrtSession {
                 session,
                 input: self.input,
@@ -160,7 +191,12 @@ mod with_ort {
     }
 
     impl OrtSession {
-        fn run_shaped(&mut self, input: &[f32]) -> Result<(Vec<i64>, Vec<f32>), String> {
+        /// Runs one frame; `sink` reads the output's shape and data in place.
+        fn run_with(
+            &mut self,
+            input: &[f32],
+            sink: &mut dyn FnMut(&[i64], &[f32]),
+        ) -> Result<(), String> {
             let tensor = ort::value::Tensor::from_array((self.input, input.to_vec()))
                 .map_err(|e| e.to_string())?;
             let outputs = self
@@ -170,13 +206,14 @@ mod with_ort {
             let (shape, data) = outputs[0]
                 .try_extract_tensor::<f32>()
                 .map_err(|e| e.to_string())?;
-            Ok((shape.to_vec(), data.to_vec()))
+            sink(shape, data);
+            Ok(())
         }
     }
 
     impl Session for OrtSession {
-        fn run(&mut self, input: &[f32]) -> Result<Vec<f32>, String> {
-            self.run_shaped(input).map(|(_, data)| data)
+        fn run(&mut self, input: &[f32], sink: &mut dyn FnMut(&[f32])) -> Result<(), String> {
+            self.run_with(input, &mut |_, data| sink(data))
         }
     }
 }

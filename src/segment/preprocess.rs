@@ -121,16 +121,26 @@ pub fn normalised_input(grey: &Grey, size: usize, model: &Model) -> Vec<f32> {
 
 /// The per-pixel argmax of `classes` planes of `h` x `w` logits, brought to `map_size`.
 pub fn argmax_map(logits: &[f32], classes: usize, h: usize, w: usize, map_size: usize) -> ClassMap {
+    // Tiles of pixels with branch-free selects, so the class loop vectorises; the
+    // first class with the largest logit wins (as a strict `>` scan from class 0).
+    const TILE: usize = 64;
     let plane = h * w;
-    let mut best = logits[..plane].to_vec();
     let mut ids = vec![0u8; plane];
-    for c in 1..classes {
-        let p = &logits[c * plane..(c + 1) * plane];
-        for i in 0..plane {
-            if p[i] > best[i] {
-                best[i] = p[i];
-                ids[i] = c as u8;
+    for start in (0..plane).step_by(TILE) {
+        let n = TILE.min(plane - start);
+        let mut best = [0.0f32; TILE];
+        let mut idx = [0u32; TILE];
+        best[..n].copy_from_slice(&logits[start..start + n]);
+        for c in 1..classes {
+            let p = &logits[c * plane + start..c * plane + start + n];
+            for ((b, i), &v) in best.iter_mut().zip(idx.iter_mut()).zip(p) {
+                let gt = v > *b;
+                *b = if gt { v } else { *b };
+                *i = if gt { c as u32 } else { *i };
             }
+        }
+        for (o, &i) in ids[start..start + n].iter_mut().zip(&idx) {
+            *o = i as u8;
         }
     }
     ClassMap::resized(w, h, w, &ids, map_size)
@@ -219,5 +229,24 @@ mod tests {
         let p = probabilities(&logits, 2, 2);
         assert!((p[0] + p[2] - 1.0).abs() < 1e-6 && (p[1] + p[3] - 1.0).abs() < 1e-6);
         assert!(p[2] > p[0] && p[1] > p[3]);
+    }
+
+    #[test]
+    fn argmax_over_tiles_takes_the_first_of_equal_logits() {
+        // 12x12 = 144 pixels: two full tiles and a part; values from a small set, so
+        // many pixels tie between classes.
+        let (classes, side) = (5usize, 12usize);
+        let plane = side * side;
+        let logits: Vec<f32> = (0..classes * plane)
+            .map(|i| (((i as u64 * 2_654_435_761) >> 9) % 4) as f32 - 1.5)
+            .collect();
+        let map = argmax_map(&logits, classes, side, side, side);
+        for i in 0..plane {
+            let v = |c: usize| logits[c * plane + i];
+            let max = (0..classes).map(v).fold(f32::NEG_INFINITY, f32::max);
+            let first = (0..classes).find(|&c| v(c) == max).unwrap();
+            assert_eq!(map.data[i] as usize, first, "pixel {i}");
+        }
+        assert!(map.data.iter().any(|&c| c > 0) && map.data.contains(&0));
     }
 }

@@ -29,8 +29,20 @@ fn known(fact: &InferenceFact, i: usize) -> Option<i64> {
 impl TractEngine {
     /// Loads and checks a model: one input [N or 1, 1, S, S], one output [N, classes, S, S].
     pub fn load(path: &Path, bytes: &[u8], config: &Config) -> Result<Self, ModelError> {
+        Self::load_batched(path, bytes, config, 1)
+    }
+
+    /// As [`TractEngine::load`], with the plan pinned to `batch` frames a run (a
+    /// session's input and output then hold `batch` frames; for `harl bench`).
+    pub fn load_batched(
+        path: &Path,
+        bytes: &[u8],
+        config: &Config,
+        batch: usize,
+    ) -> Result<Self, ModelError> {
         let err = |m: String| ModelError::new(path, m);
-        let (input, classes) = expected_shapes(config);
+        let (mut input, classes) = expected_shapes(config);
+        input[0] = batch.max(1);
         let model = tract_onnx::onnx()
             .model_for_read(&mut &bytes[..])
             .map_err(|e| {
@@ -77,7 +89,7 @@ impl TractEngine {
             })?;
         let out = typed.output_fact(0).map_err(|e| err(first_line(e)))?;
         let shape: Option<Vec<usize>> = out.shape.as_concrete().map(|s| s.to_vec());
-        let want = vec![1, classes, input[2], input[3]];
+        let want = vec![input[0], classes, input[2], input[3]];
         if shape.as_ref() != Some(&want) {
             let found = shape.map_or_else(|| format!("{:?}", out.shape), |s| format!("{s:?}"));
             return Err(err(format!(
@@ -88,6 +100,17 @@ impl TractEngine {
         let plan = typed.into_runnable().map_err(|e| err(first_line(e)))?;
         Ok(Self { plan, input })
     }
+}
+
+/// Spreads tract's matrix products over `threads` threads process-wide (one: inline).
+#[cfg(feature = "tract-multithread")]
+pub fn set_matmul_threads(threads: usize) {
+    use tract_linalg::multithread::{Executor, set_default_executor};
+    set_default_executor(if threads <= 1 {
+        Executor::SingleThread
+    } else {
+        Executor::multithread_with_name(threads, "harl-tract-mm")
+    });
 }
 
 impl Engine for TractEngine {
@@ -113,11 +136,12 @@ struct TractSession {
 }
 
 impl Session for TractSession {
-    fn run(&mut self, input: &[f32]) -> Result<Vec<f32>, String> {
+    fn run(&mut self, input: &[f32], sink: &mut dyn FnMut(&[f32])) -> Result<(), String> {
         let tensor = Tensor::from_shape(&self.input, input).map_err(first_line)?;
         let out = self.state.run(tvec!(tensor.into())).map_err(first_line)?;
         let logits = out.first().ok_or("the model returned no output")?;
         let plain = logits.try_as_plain_ram().map_err(first_line)?;
-        Ok(plain.as_slice::<f32>().map_err(first_line)?.to_vec())
+        sink(plain.as_slice::<f32>().map_err(first_line)?);
+        Ok(())
     }
 }
