@@ -1585,6 +1585,46 @@ mod model {
 
     #[cfg(feature = "onnxruntime")]
     #[test]
+    fn onnxruntime_refuses_models_that_break_the_contract() {
+        let Some(lib) = std::env::var_os("ORT_DYLIB_PATH") else {
+            eprintln!(
+                "onnxruntime_refuses_models_that_break_the_contract: ORT_DYLIB_PATH is not set: the onnxruntime engine is not tested"
+            );
+            return;
+        };
+        let dir = scratch("model-ort-bad");
+        let out = dir.join("out.mcap");
+        let input = fixture("crossing.mcap");
+        for (name, needle) in [
+            ("bad_rgb_input.onnx", "expected input [N, 1, 224, 224]"),
+            ("bad_classes21.onnx", "expected output [N, 28, 224, 224]"),
+            ("bad_size256.onnx", "expected input [N, 1, 224, 224]"),
+            ("not_onnx.onnx", "expected an ONNX model"),
+        ] {
+            let path = model(name);
+            let run = harl(&[
+                "label",
+                input.to_str().unwrap(),
+                "-o",
+                out.to_str().unwrap(),
+                "--model",
+                &path,
+                "--prefer-model",
+                "--engine",
+                "onnxruntime",
+                "--ort-lib",
+                lib.to_str().unwrap(),
+            ]);
+            let err = stderr(&run);
+            assert_eq!(run.status.code(), Some(2), "{name}: {err}");
+            assert!(err.contains(&path) && err.contains(needle), "{name}: {err}");
+            assert_eq!(err.lines().count(), 1, "{err}");
+        }
+        assert!(listing(&dir).is_empty());
+    }
+
+    #[cfg(feature = "onnxruntime")]
+    #[test]
     fn onnxruntime_and_tract_agree_on_the_tiny_model() {
         let Some(lib) = std::env::var_os("ORT_DYLIB_PATH") else {
             eprintln!(
