@@ -123,13 +123,8 @@ mod with_ort {
             input_name: engine.input_name.clone(),
         };
         let shape = match static_out {
-            // Declared: compare without running (batch taken as 1).
-            Some(mut d) => {
-                if let Some(b) = d.first_mut() {
-                    *b = 1;
-                }
-                d
-            }
+            // Declared: compare without running.
+            Some(d) => d,
             // Dynamic class or spatial dimensions: run one frame to see them.
             None => {
                 let probe = vec![0.0f32; input.iter().product()];
@@ -139,7 +134,7 @@ mod with_ort {
                 shape
             }
         };
-        if shape != want {
+        if !fits(&shape, &want) {
             return Err(err(format!(
                 "expected output [N, {classes}, {}, {}], found {shape:?}",
                 input[2], input[3]
