@@ -584,6 +584,25 @@ mod bad_input {
     }
 
     #[test]
+    fn a_length_larger_than_its_record_is_refused_without_allocating_it() {
+        fails_cleanly("huge_length.mcap", "claims 3772055552 bytes");
+        // Under a 2 GB address-space limit the claimed 3.7 GB could not even be asked
+        // for: the same clean exit 3 shows nothing tried.
+        let dir = scratch("bad-huge-limited");
+        let input = fixture("bad/huge_length.mcap");
+        let run = std::process::Command::new("sh")
+            .arg("-c")
+            .arg("ulimit -v 2000000 && exec \"$0\" label \"$1\" -o \"$2\"")
+            .arg(env!("CARGO_BIN_EXE_harl"))
+            .arg(&input)
+            .arg(dir.join("out.mcap"))
+            .output()
+            .expect("run harl under ulimit");
+        assert_eq!(run.status.code(), Some(3), "{}", stderr(&run));
+        assert!(listing(&dir).is_empty());
+    }
+
+    #[test]
     fn not_an_mcap_log() {
         fails_cleanly("not_mcap.mcap", "not an MCAP log");
     }

@@ -1,4 +1,5 @@
-//! Arbitrary bytes as each kind of input message harl decodes.
+//! Arbitrary bytes as each kind of input message harl decodes (camera frames on to the
+//! model's grey input).
 #![no_main]
 
 use std::sync::Arc;
@@ -20,7 +21,8 @@ fn decoders() -> Vec<ChannelDecoder> {
     [
         (Role::Semantic, "protobuf", Some(raw.clone())),
         (Role::Camera, "protobuf", Some(raw)),
-        (Role::Semantic, "protobuf", Some(compressed)),
+        (Role::Semantic, "protobuf", Some(compressed.clone())),
+        (Role::Camera, "protobuf", Some(compressed)),
         (Role::Calibration, "protobuf", Some(calibration)),
         (Role::Speed, "protobuf", Some(label)),
         (Role::Acceleration, "json", None),
@@ -32,7 +34,13 @@ fn decoders() -> Vec<ChannelDecoder> {
 
 libfuzzer_sys::fuzz_target!(|data: &[u8]| {
     let data: Arc<[u8]> = Arc::from(data);
+    let config = harl::Config::default();
     for d in decoders() {
-        let _ = d.decode(0, &data);
+        // Camera frames go on through what the model stage does to them.
+        if let Ok(harl::decode::Decoded::Frame(frame)) = d.decode(0, &data)
+            && let Ok(grey) = harl::segment::preprocess::to_grey(&frame.image, config.model.luma)
+        {
+            let _ = harl::segment::preprocess::normalised_input(&grey, 224, &config.model);
+        }
     }
 });

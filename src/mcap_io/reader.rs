@@ -185,14 +185,16 @@ impl<R: Read> RecordReader<R> {
                 }
                 LinearReadEvent::Record { opcode, data } => {
                     self.records += 1;
-                    let record = mcap::parse_record(opcode, data).map_err(|e| {
-                        self.done = true;
-                        ReadError::Format {
-                            what: format!("corrupt log: record with opcode {opcode:#04x}: {e}"),
-                            record: self.records,
-                            bytes: self.bytes,
-                        }
-                    })?;
+                    let record = super::lengths::check(opcode, data)
+                        .and_then(|()| mcap::parse_record(opcode, data).map_err(|e| e.to_string()))
+                        .map_err(|e| {
+                            self.done = true;
+                            ReadError::Format {
+                                what: format!("corrupt log: record with opcode {opcode:#04x}: {e}"),
+                                record: self.records,
+                                bytes: self.bytes,
+                            }
+                        })?;
                     if let Some(item) = keep(&mut self.in_summary, record) {
                         return Ok(Some(item));
                     }

@@ -90,6 +90,9 @@ fn read_at_end<F: Read + Seek>(file: &mut F, len: u64) -> std::io::Result<Option
         else {
             return Ok(None);
         };
+        if super::lengths::check(opcode, body).is_err() {
+            return Ok(None);
+        }
         match mcap::parse_record(opcode, body) {
             Ok(Record::Channel(c)) => {
                 out.topics.insert(c.id, c.topic);
