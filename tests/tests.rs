@@ -836,6 +836,28 @@ mod import_a2d2 {
         run_ok(&args)
     }
 
+    #[test]
+    fn import_to_standard_output_gives_the_same_messages_as_to_a_file() {
+        let dir = scratch("a2d2-stdout");
+        let file = dir.join("file.mcap");
+        let seq = ["--sequence", "20180807_145028"];
+        import_ok(&root(), &file, &seq);
+        let run = import(&[
+            root().to_str().unwrap(),
+            "-o",
+            "-",
+            "--quiet",
+            seq[0],
+            seq[1],
+        ]);
+        assert!(run.status.success(), "{}", stderr(&run));
+        let piped = dir.join("piped.mcap");
+        std::fs::write(&piped, &run.stdout).expect("write");
+        let (a, b) = (messages(&file), messages(&piped));
+        assert!(!a.is_empty());
+        assert_eq!(a, b);
+    }
+
     fn copy_dir(from: &Path, to: &Path) {
         std::fs::create_dir_all(to).expect("mkdir");
         for entry in std::fs::read_dir(from).expect("read_dir") {

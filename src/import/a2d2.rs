@@ -845,9 +845,6 @@ fn control_events(pedal: &[(u64, f64)], brake: &[(u64, f64)], m: &ActionMapping)
 
 /// Finds and reads everything but the frames' pixels.
 pub fn plan(args: &A2d2Args) -> Result<Plan, Error> {
-    if args.output.as_os_str() == "-" {
-        return Err(usage("-o: harl import writes a file, not standard output").into());
-    }
     if args.threads == Some(0) {
         return Err(usage("--threads must be at least 1").into());
     }
@@ -1142,21 +1139,50 @@ impl Plan {
         .encode_to_vec()
     }
 
-    /// Writes the log: frames one at a time, merged with the bus samples in time order.
+    /// Writes the log: frames one at a time, merged with the bus samples in time order,
+    /// to the output file (through a temporary file) or, for `-`, to standard output.
     pub fn write(self, progress: &dyn Progress) -> Result<ImportReport, Error> {
+        if self.output.as_os_str() == "-" {
+            let sink = mcap::write::NoSeek::new(BufWriter::new(std::io::stdout()));
+            let options = self.write_options.clone().disable_seeking(true);
+            let (report, sink) = self.write_into(sink, options, "<stdout>", progress)?;
+            let mut out = sink.into_inner();
+            std::io::Write::flush(&mut out).map_err(|e| Error::Write {
+                file: "<stdout>".into(),
+                message: e.to_string(),
+            })?;
+            return Ok(report);
+        }
         let out_name = self.output.display().to_string();
         let (guard, file) = AtomicFile::create(&self.output)?;
+        let options = self.write_options.clone();
+        let (report, sink) = self.write_into(BufWriter::new(file), options, &out_name, progress)?;
+        let file = sink.into_inner().map_err(|e| Error::Write {
+            file: out_name.clone(),
+            message: e.error().to_string(),
+        })?;
+        guard.commit(file)?;
+        Ok(report)
+    }
+
+    fn write_into<W: std::io::Write + std::io::Seek>(
+        &self,
+        sink: W,
+        options: mcap::WriteOptions,
+        out_name: &str,
+        progress: &dyn Progress,
+    ) -> Result<(ImportReport, W), Error> {
         let log = LogOut::new(
-            BufWriter::new(file),
-            self.write_options.clone(),
-            &out_name,
+            sink,
+            options,
+            out_name,
             self.sequence.labels_dir.is_some(),
             self.bus.is_some(),
         )?;
         let frame_id = format!("cam_{}", self.camera);
         let (report, log) = std::thread::scope(|s| {
             let (tx, rx) = sync_channel(IN_FLIGHT);
-            let plan = &self;
+            let plan = self;
             let id = frame_id.as_str();
             let handle = std::thread::Builder::new()
                 .name("harl-a2d2-read".into())
@@ -1170,12 +1196,7 @@ impl Plan {
         })?;
         let metadata = self.metadata(&report);
         let sink = log.finish("a2d2", metadata)?;
-        let file = sink.into_inner().map_err(|e| Error::Write {
-            file: out_name.clone(),
-            message: e.error().to_string(),
-        })?;
-        guard.commit(file)?;
-        Ok(report)
+        Ok((report, sink))
     }
 
     fn write_frames<W: std::io::Write + std::io::Seek>(
