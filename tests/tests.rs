@@ -1537,23 +1537,15 @@ mod model {
         );
     }
 
-    #[test]
-    fn models_that_break_the_contract_exit_2_naming_the_file() {
-        let dir = scratch("model-bad");
+    /// Each (model, needle): exit 2, one line naming the model file and saying `needle`,
+    /// nothing left behind.
+    fn refused(scratch_name: &str, engine: &[&str], cases: &[(&str, &str)]) {
+        let dir = scratch(scratch_name);
         let out = dir.join("out.mcap");
         let input = fixture("crossing.mcap");
-        for (name, needle) in [
-            (
-                "bad_rgb_input.onnx",
-                "expected 1 input channels (grey), found 3",
-            ),
-            ("bad_classes21.onnx", "expected output [N, 28, 224, 224]"),
-            ("bad_size256.onnx", "expected 224 input rows, found 256"),
-            ("not_onnx.onnx", "expected an ONNX model"),
-            ("missing.onnx", "cannot read the model"),
-        ] {
+        for (name, needle) in cases {
             let path = model(name);
-            let run = harl(&[
+            let mut args = vec![
                 "label",
                 input.to_str().unwrap(),
                 "-o",
@@ -1561,13 +1553,33 @@ mod model {
                 "--model",
                 &path,
                 "--prefer-model",
-            ]);
+            ];
+            args.extend_from_slice(engine);
+            let run = harl(&args);
             let err = stderr(&run);
             assert_eq!(run.status.code(), Some(2), "{name}: {err}");
             assert!(err.contains(&path) && err.contains(needle), "{name}: {err}");
             assert_eq!(err.lines().count(), 1, "{err}");
         }
         assert!(listing(&dir).is_empty());
+    }
+
+    #[test]
+    fn models_that_break_the_contract_exit_2_naming_the_file() {
+        refused(
+            "model-bad",
+            &[],
+            &[
+                (
+                    "bad_rgb_input.onnx",
+                    "expected 1 input channels (grey), found 3",
+                ),
+                ("bad_classes21.onnx", "expected output [N, 28, 224, 224]"),
+                ("bad_size256.onnx", "expected 224 input rows, found 256"),
+                ("not_onnx.onnx", "expected an ONNX model"),
+                ("missing.onnx", "cannot read the model"),
+            ],
+        );
     }
 
     #[test]
@@ -1633,35 +1645,21 @@ mod model {
             );
             return;
         };
-        let dir = scratch("model-ort-bad");
-        let out = dir.join("out.mcap");
-        let input = fixture("crossing.mcap");
-        for (name, needle) in [
-            ("bad_rgb_input.onnx", "expected input [N, 1, 224, 224]"),
-            ("bad_classes21.onnx", "expected output [N, 28, 224, 224]"),
-            ("bad_size256.onnx", "expected input [N, 1, 224, 224]"),
-            ("not_onnx.onnx", "expected an ONNX model"),
-        ] {
-            let path = model(name);
-            let run = harl(&[
-                "label",
-                input.to_str().unwrap(),
-                "-o",
-                out.to_str().unwrap(),
-                "--model",
-                &path,
-                "--prefer-model",
+        refused(
+            "model-ort-bad",
+            &[
                 "--engine",
                 "onnxruntime",
                 "--ort-lib",
                 lib.to_str().unwrap(),
-            ]);
-            let err = stderr(&run);
-            assert_eq!(run.status.code(), Some(2), "{name}: {err}");
-            assert!(err.contains(&path) && err.contains(needle), "{name}: {err}");
-            assert_eq!(err.lines().count(), 1, "{err}");
-        }
-        assert!(listing(&dir).is_empty());
+            ],
+            &[
+                ("bad_rgb_input.onnx", "expected input [N, 1, 224, 224]"),
+                ("bad_classes21.onnx", "expected output [N, 28, 224, 224]"),
+                ("bad_size256.onnx", "expected input [N, 1, 224, 224]"),
+                ("not_onnx.onnx", "expected an ONNX model"),
+            ],
+        );
     }
 
     #[cfg(feature = "onnxruntime")]
