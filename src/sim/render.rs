@@ -807,27 +807,16 @@ impl Renderer {
 
 #[cfg(test)]
 mod tests {
-    use super::super::world::{Activity, Dynamics, Ego, Layout, Look};
+    use super::super::world::{Dynamics, Ego, Layout, Look};
     use super::*;
 
     fn ped(id: u32, x: f64, y: f64, height: f64) -> Pedestrian {
-        Pedestrian {
-            id,
-            x,
-            y,
-            vx: 0.0,
-            vy: 0.0,
-            height,
-            radius: 0.25,
-            look: Look {
-                head: 120.0,
-                torso: 60.0,
-                legs: 40.0,
-            },
-            walked: 0.0,
-            activity: Activity::Waiting,
-            scripted: false,
-        }
+        let look = Look {
+            head: 120.0,
+            torso: 60.0,
+            legs: 40.0,
+        };
+        super::super::scenario::pedestrian(id, x, y, height, look)
     }
 
     fn van(front_x: f64) -> Block {

@@ -192,7 +192,8 @@ fn look(rng: &mut Rng) -> Look {
     }
 }
 
-fn pedestrian(id: u32, x: f64, y: f64, height: f64, look: Look) -> Pedestrian {
+/// A pedestrian standing still, waiting, not scripted.
+pub(super) fn pedestrian(id: u32, x: f64, y: f64, height: f64, look: Look) -> Pedestrian {
     Pedestrian {
         id,
         x,
