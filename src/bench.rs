@@ -92,40 +92,55 @@ struct Measure {
     rss_mib: f64,
 }
 
-fn measure_harl(log: &Path, out: &Path, sidecar: bool, runs: u32) -> Result<Measure, Error> {
-    let exe = std::env::current_exe()
-        .map_err(|e| Error::Usage(format!("cannot find harl itself: {e}")))?;
-    let json = out.with_extension("summary.json");
-    let mut best = Measure::default();
-    for _ in 0..runs {
-        let mut cmd = Command::new(&exe);
-        cmd.arg("label")
-            .arg(log)
-            .arg("-o")
-            .arg(out)
-            .arg("--quiet")
-            .arg("--threads")
-            .arg("1");
-        cmd.arg("--summary-json").arg(&json);
-        if sidecar {
-            cmd.arg("--sidecar");
-        }
-        let status = cmd
-            .status()
-            .map_err(|e| Error::Usage(format!("cannot run harl label: {e}")))?;
-        if !status.success() {
-            return Err(Error::Usage(format!(
-                "harl label {} failed: {status}",
-                log.display()
-            )));
-        }
-        let text = std::fs::read_to_string(&json).unwrap_or_default();
-        let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        let m = Measure {
+impl Measure {
+    /// Frames, frames/s and peak memory of a `--summary-json` summary.
+    fn of_summary(v: &serde_json::Value) -> Self {
+        Self {
             frames: v["frames"].as_u64().unwrap_or(0),
             fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
             rss_mib: v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1 << 20) as f64,
-        };
+        }
+    }
+}
+
+/// `harl label LOG -o OUT --quiet EXTRA...` in its own process; its `--summary-json`.
+fn run_label(
+    log: &Path,
+    out: &Path,
+    extra: &[&std::ffi::OsStr],
+) -> Result<serde_json::Value, Error> {
+    let exe = std::env::current_exe()
+        .map_err(|e| Error::Usage(format!("cannot find harl itself: {e}")))?;
+    let json = out.with_extension("summary.json");
+    let status = Command::new(&exe)
+        .arg("label")
+        .arg(log)
+        .arg("-o")
+        .arg(out)
+        .arg("--quiet")
+        .arg("--summary-json")
+        .arg(&json)
+        .args(extra)
+        .status()
+        .map_err(|e| Error::Usage(format!("cannot run harl label: {e}")))?;
+    if !status.success() {
+        return Err(Error::Usage(format!(
+            "harl label {} failed: {status}",
+            log.display()
+        )));
+    }
+    let text = std::fs::read_to_string(&json).unwrap_or_default();
+    Ok(serde_json::from_str(&text).unwrap_or_default())
+}
+
+fn measure_harl(log: &Path, out: &Path, sidecar: bool, runs: u32) -> Result<Measure, Error> {
+    let mut extra: Vec<&std::ffi::OsStr> = vec!["--threads".as_ref(), "1".as_ref()];
+    if sidecar {
+        extra.push("--sidecar".as_ref());
+    }
+    let mut best = Measure::default();
+    for _ in 0..runs {
+        let m = Measure::of_summary(&run_label(log, out, &extra)?);
         if m.fps > best.fps {
             best = m;
         }
@@ -214,40 +229,22 @@ fn label_with_model(
     engine: &str,
     threads: usize,
 ) -> Result<(Measure, f64), Error> {
-    let exe = std::env::current_exe()
-        .map_err(|e| Error::Usage(format!("cannot find harl itself: {e}")))?;
-    let json = out.with_extension("summary.json");
-    let status = Command::new(&exe)
-        .arg("label")
-        .arg(log)
-        .arg("-o")
-        .arg(out)
-        .args([
-            "--quiet",
-            "--write-semantic",
-            "--engine",
-            engine,
-            "--threads",
-        ])
-        .arg(threads.to_string())
-        .arg("--model")
-        .arg(model)
-        .arg("--summary-json")
-        .arg(&json)
-        .status()
-        .map_err(|e| Error::Usage(format!("cannot run harl label: {e}")))?;
-    if !status.success() {
-        return Err(Error::Usage(format!("harl label --model failed: {status}")));
-    }
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap_or_default())
-            .unwrap_or_default();
+    let t = threads.to_string();
+    let v = run_label(
+        log,
+        out,
+        &[
+            "--write-semantic".as_ref(),
+            "--engine".as_ref(),
+            engine.as_ref(),
+            "--threads".as_ref(),
+            t.as_ref(),
+            "--model".as_ref(),
+            model.as_os_str(),
+        ],
+    )?;
     Ok((
-        Measure {
-            frames: v["frames"].as_u64().unwrap_or(0),
-            fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
-            rss_mib: v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1 << 20) as f64,
-        },
+        Measure::of_summary(&v),
         v["model_load_seconds"].as_f64().unwrap_or(0.0),
     ))
 }
@@ -364,10 +361,10 @@ fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
     }
     #[cfg(not(feature = "tract-multithread"))]
     println!("(tract's multithreaded matmul: build with --features tract-multithread)");
-    let bytes = std::fs::read(model).map_err(|e| Error::Usage(e.to_string()))?;
+    let file = crate::segment::engine::read_model(model)?;
     for batch in [2usize, 4] {
         let engine =
-            crate::segment::tract::TractEngine::load_batched(model, &bytes, &config, batch)?;
+            crate::segment::tract::TractEngine::load_batched(model, &file.bytes, &config, batch)?;
         let many = input.repeat(batch);
         let runs = (frames as usize / batch).max(threads);
         let fps = batch as f64 * bare_inference(&engine, &many, threads, runs)?;
