@@ -6,25 +6,9 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use crate::config::{Compression, Config};
+use crate::config::Config;
 use crate::error::Error;
 use crate::pipeline::Report;
-
-/// mcap write options from the configuration and thread count.
-pub fn write_options(config: &Config, threads: usize) -> mcap::WriteOptions {
-    let compression = match config.output.compression {
-        Compression::Zstd => Some(mcap::Compression::Zstd),
-        Compression::Lz4 => Some(mcap::Compression::Lz4),
-        Compression::None => None,
-    };
-    mcap::WriteOptions::new()
-        .compression(compression)
-        .chunk_size(Some(config.output.chunk_size))
-        .compression_level(config.output.compression_level)
-        .library(concat!("harl ", env!("CARGO_PKG_VERSION")))
-        // One thread: compress inline; more: zstd's own workers.
-        .compression_threads(if threads <= 1 { 0 } else { threads as u32 })
-}
 
 /// Peak resident memory of this process (VmHWM), where the OS tells it.
 pub fn peak_rss_bytes() -> Option<u64> {
@@ -83,6 +67,10 @@ pub struct BenchArgs {
     /// Inference threads for --model (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// The onnxruntime shared library for the model benchmark (default: ORT_DYLIB_PATH,
+    /// else the onnxruntime wheel of python3 on PATH).
+    #[arg(long)]
+    pub ort_lib: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -228,21 +216,22 @@ fn label_with_model(
     model: &Path,
     engine: &str,
     threads: usize,
+    ort_lib: Option<&Path>,
 ) -> Result<(Measure, f64), Error> {
     let t = threads.to_string();
-    let v = run_label(
-        log,
-        out,
-        &[
-            "--write-semantic".as_ref(),
-            "--engine".as_ref(),
-            engine.as_ref(),
-            "--threads".as_ref(),
-            t.as_ref(),
-            "--model".as_ref(),
-            model.as_os_str(),
-        ],
-    )?;
+    let mut flags: Vec<&std::ffi::OsStr> = vec![
+        "--write-semantic".as_ref(),
+        "--engine".as_ref(),
+        engine.as_ref(),
+        "--threads".as_ref(),
+        t.as_ref(),
+        "--model".as_ref(),
+        model.as_os_str(),
+    ];
+    if let Some(lib) = ort_lib {
+        flags.extend(["--ort-lib".as_ref(), lib.as_os_str()]);
+    }
+    let v = run_label(log, out, &flags)?;
     Ok((
         Measure::of_summary(&v),
         v["model_load_seconds"].as_f64().unwrap_or(0.0),
@@ -341,7 +330,7 @@ fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
             .map_or("?".into(), |p| p.to_string()),
     );
     println!("{:<52} {:>9}", "", "frames/s");
-    let (tract, _) = load(EngineKind::Tract, model, &config, None)?;
+    let tract = load(EngineKind::Tract, model, &config, None)?.engine;
     let bare = bare_inference(tract.as_ref(), &input, threads, frames as usize)?;
     row(
         &format!("tract bare, {threads} single-threaded states, batch 1"),
@@ -377,13 +366,15 @@ fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
     let out = args.dir.join("model-tract.mcap");
     let tract_e2e = e2e_row(
         "harl label --engine tract (end to end)",
-        label_with_model(&log, &out, model, "tract", threads)?,
+        label_with_model(&log, &out, model, "tract", threads, None)?,
         bare,
     );
     let mut best = tract_e2e;
     let mut labelled = vec![("tract", out)];
-    if cfg!(feature = "onnxruntime") && std::env::var_os("ORT_DYLIB_PATH").is_some() {
-        let (ort, _) = load(EngineKind::Onnxruntime, model, &config, None)?;
+    let ort_lib = crate::segment::engine::find_ort_library(args.ort_lib.as_deref());
+    if let (true, Some(lib)) = (cfg!(feature = "onnxruntime"), &ort_lib) {
+        println!("(onnxruntime: {} from {})", lib.path.display(), lib.source);
+        let ort = load(EngineKind::Onnxruntime, model, &config, Some(&lib.path))?.engine;
         let bare = bare_inference(ort.as_ref(), &input, threads, frames as usize)?;
         row(
             &format!("onnxruntime via harl bare, {threads} one-thread sessions"),
@@ -393,12 +384,14 @@ fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
         let out = args.dir.join("model-ort.mcap");
         best = best.max(e2e_row(
             "harl label --engine onnxruntime (end to end)",
-            label_with_model(&log, &out, model, "onnxruntime", threads)?,
+            label_with_model(&log, &out, model, "onnxruntime", threads, Some(&lib.path))?,
             bare,
         ));
         labelled.push(("onnxruntime", out));
     } else {
-        println!("(onnxruntime engine: build with --features onnxruntime and set ORT_DYLIB_PATH)");
+        println!(
+            "(onnxruntime engine: not measured; it needs the onnxruntime feature (default) and its library: --ort-lib, ORT_DYLIB_PATH or the onnxruntime wheel)"
+        );
     }
     let n = frames.to_string();
     for sessions in [1, threads] {

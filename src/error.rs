@@ -77,12 +77,21 @@ pub enum Error {
         /// How to proceed.
         hint: &'static str,
     },
+    /// The log has camera frames (or none), but not one could be labelled.
+    #[error(
+        "{file}: labelled 0 of {frames} camera frames{reasons}: expected at least one label (--allow-empty accepts a run that labels nothing)"
+    )]
+    NothingLabelled {
+        /// The input file.
+        file: String,
+        /// Camera frames seen.
+        frames: u64,
+        /// Skip counts by reason, in words.
+        reasons: String,
+    },
     /// The model does not fit the contract, or inference failed.
     #[error(transparent)]
     Model(#[from] ModelError),
-    /// A dataset cannot be imported.
-    #[error(transparent)]
-    Import(#[from] crate::import::ImportError),
     /// The output cannot be written.
     #[error("{file}: cannot write: {message}")]
     Write {
@@ -101,9 +110,9 @@ impl Error {
             Self::Open { .. }
             | Self::Read { .. }
             | Self::Decode { .. }
-            | Self::MissingChannel { .. } => ErrorKind::BadInput,
+            | Self::MissingChannel { .. }
+            | Self::NothingLabelled { .. } => ErrorKind::BadInput,
             Self::Write { .. } => ErrorKind::Output,
-            Self::Import(e) => e.kind(),
         }
     }
 }

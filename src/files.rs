@@ -141,6 +141,13 @@ pub fn label_paths(
             what,
             hint,
         },
+        Error::NothingLabelled {
+            frames, reasons, ..
+        } => Error::NothingLabelled {
+            file: name.clone(),
+            frames,
+            reasons,
+        },
         other => other,
     };
     if output == "-" {

@@ -71,6 +71,8 @@ pub struct LabelOptions {
     pub metadata: BTreeMap<String, String>,
     /// mcap write options (compression, chunk size, seeking).
     pub write_options: mcap::WriteOptions,
+    /// Succeed even when no frame could be labelled (otherwise that is bad input).
+    pub allow_empty: bool,
 }
 
 /// What a run did.
@@ -659,6 +661,26 @@ fn missing(file: &str, topic: &str, what: &'static str, ground_truth: bool) -> E
     }
 }
 
+/// Why frames were not labelled, for the error of a run that labelled none.
+fn skip_reasons(report: &Report) -> String {
+    let mut reasons: Vec<String> = report
+        .skipped
+        .iter()
+        .map(|(reason, n)| format!("{n} {reason}"))
+        .collect();
+    if report.undecodable > 0 {
+        reasons.push(format!("{} undecodable messages", report.undecodable));
+    }
+    if let Some(stopped) = &report.stopped_early {
+        reasons.push(format!("stopped early: {stopped}"));
+    }
+    if reasons.is_empty() {
+        String::new()
+    } else {
+        format!(" (skipped: {})", reasons.join("; "))
+    }
+}
+
 /// Labels one log: reads `input`, writes the labelled log to `output`, and hands the
 /// output back with a report. On error the output holds garbage: the caller drops it.
 pub fn label<R, W>(
@@ -681,6 +703,7 @@ where
         write_semantic,
         metadata: extra_metadata,
         write_options,
+        allow_empty,
     } = options;
     let ground_truth = matches!(source, Source::GroundTruth);
     if let Some(summary) = &summary {
@@ -824,6 +847,13 @@ where
     report.undecodable = undecodable;
     report.stopped_early = read.stopped_early;
     if report.labelled == 0 {
+        if !allow_empty {
+            return Err(Error::NothingLabelled {
+                file: input_name,
+                frames: report.frames,
+                reasons: skip_reasons(&report),
+            });
+        }
         report.reward_min = 0.0;
         report.reward_max = 0.0;
     }

@@ -93,6 +93,22 @@ mod util {
             .collect()
     }
 
+    /// The key-value pairs of the metadata record `name` of a log.
+    pub fn metadata_record(path: &Path, name: &str) -> std::collections::BTreeMap<String, String> {
+        let bytes = std::fs::read(path).expect("read");
+        let summary = mcap::Summary::read(&bytes)
+            .expect("summary")
+            .expect("has one");
+        let index = summary
+            .metadata_indexes
+            .iter()
+            .find(|m| m.name == name)
+            .unwrap_or_else(|| panic!("a {name} metadata record"));
+        mcap::read::metadata(&bytes, index)
+            .expect("metadata")
+            .metadata
+    }
+
     /// Files left in a directory.
     pub fn listing(dir: &Path) -> Vec<String> {
         let mut names: Vec<String> = std::fs::read_dir(dir)
@@ -136,6 +152,47 @@ mod label {
             let ts = l.timestamp.expect("timestamp");
             assert_eq!(ts.seconds as u64 * 1_000_000_000 + ts.nanos as u64, t);
         }
+    }
+
+    /// Issue 9, item 2: a run that labels nothing is a failure, not a success.
+    #[test]
+    fn a_run_that_labels_no_frame_exits_3_unless_allow_empty() {
+        let dir = scratch("empty-run");
+        let config = dir.join("tight.toml");
+        // crossing.mcap's speed samples lie 7 ms off its frames: a 1 ms gap finds none.
+        std::fs::write(&config, "[align]\nmax_sample_gap_s = 0.001\n").expect("config");
+        let out = dir.join("out.mcap");
+        let input = fixture("crossing.mcap");
+        let args = [
+            "label",
+            input.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+        ];
+        let run = harl(&args);
+        let err = stderr(&run);
+        assert_eq!(run.status.code(), Some(3), "{err}");
+        assert_eq!(err.lines().count(), 1, "one line: {err}");
+        assert!(err.contains("crossing.mcap"), "{err}");
+        assert!(
+            err.contains("labelled 0 of 80 camera frames")
+                && err.contains("80 no speed sample within max_sample_gap_s")
+                && err.contains("--allow-empty"),
+            "{err}"
+        );
+        assert_eq!(listing(&dir), vec!["tight.toml"], "no output left behind");
+
+        let mut allowed = args.to_vec();
+        allowed.push("--allow-empty");
+        run_ok(&allowed);
+        assert!(labels(&out).is_empty());
+        assert_eq!(
+            messages(&out).len(),
+            messages(&input).len(),
+            "the input's messages copied"
+        );
     }
 
     #[test]
@@ -747,7 +804,7 @@ mod backpressure {
         };
         let config = harl::Config::default();
         let options = LabelOptions {
-            write_options: harl::bench::write_options(&config, 1),
+            write_options: harl::mcap_io::write_options(&config.output, 1),
             config,
             sidecar: false,
             recover: false,
@@ -756,6 +813,7 @@ mod backpressure {
             source: harl::segment::Source::GroundTruth,
             write_semantic: false,
             metadata: Default::default(),
+            allow_empty: false,
         };
         let run = std::thread::Builder::new()
             .name("pipeline".into())
@@ -900,18 +958,7 @@ mod import_a2d2 {
     }
 
     fn metadata(path: &Path) -> std::collections::BTreeMap<String, String> {
-        let bytes = std::fs::read(path).expect("read");
-        let summary = mcap::Summary::read(&bytes)
-            .expect("summary")
-            .expect("has one");
-        let index = summary
-            .metadata_indexes
-            .iter()
-            .find(|m| m.name == "a2d2")
-            .expect("an a2d2 metadata record");
-        mcap::read::metadata(&bytes, index)
-            .expect("metadata")
-            .metadata
+        metadata_record(path, "a2d2")
     }
 
     fn topics(path: &Path) -> std::collections::BTreeSet<String> {
@@ -1041,7 +1088,7 @@ mod import_a2d2 {
             .collect();
         assert_eq!(c.k, k, "K row-major from CamMatrix");
         assert_eq!((c.width, c.height), (192, 120));
-        // Speed in m/s; bus timestamps (UTC) moved 37 s onto the cameras' TAI clock.
+        // Speed in m/s; the fixture's bus shares the cameras' clock: no shift.
         let bus: serde_json::Value = serde_json::from_slice(
             &std::fs::read(
                 root()
@@ -1058,10 +1105,7 @@ mod import_a2d2 {
             speeds.len(),
             bus["vehicle_speed"]["values"].as_array().unwrap().len()
         );
-        assert_eq!(
-            speeds[0].1,
-            (first[0].as_u64().unwrap() + 37_000_000) * 1000
-        );
+        assert_eq!(speeds[0].1, first[0].as_u64().unwrap() * 1000);
         for m in &speeds {
             let v = json(&m.4);
             let kmh = v["vehicle_speed_kmh"].as_f64().unwrap();
@@ -1071,8 +1115,9 @@ mod import_a2d2 {
         assert_eq!(json(&imu.4)["linear_acceleration"]["x"], 1.0);
         let meta = metadata(&log);
         for (key, value) in [
-            ("clock", "TAI"),
-            ("bus_clock_offset_s", "37"),
+            ("clock", "cameras (cam_tstamp)"),
+            ("bus_clock_offset_s", "0"),
+            ("bus_clock", "same clock as the cameras"),
             ("sequence", SEQ),
             ("package", "camera_lidar_semantic"),
             ("camera", "front_center"),
@@ -1387,6 +1432,95 @@ mod import_a2d2 {
         assert!(listing(&out_dir).is_empty());
     }
 
+    /// The fixture with sequence SEQ's bus timestamps moved by `shift_us`.
+    fn bus_shifted(name: &str, shift_us: i64) -> (PathBuf, PathBuf) {
+        broken(name, |data| {
+            let file = data
+                .join("camera_lidar_semantic_bus")
+                .join(SEQ)
+                .join("bus/20180807145028_bus_signals.json");
+            let mut bus: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(&file).expect("bus")).expect("json");
+            for signal in bus.as_object_mut().expect("object").values_mut() {
+                for pair in signal["values"].as_array_mut().expect("values") {
+                    pair[0] = (pair[0].as_i64().expect("t_us") + shift_us).into();
+                }
+            }
+            std::fs::write(&file, serde_json::to_vec(&bus).expect("json")).expect("write");
+        })
+    }
+
+    /// Issue 9, item 1: a bus on UTC (37 s behind the cameras' TAI) is found from the
+    /// data and shifted; the labels are those of the fixture on one clock.
+    #[test]
+    fn a_bus_on_utc_is_detected_and_shifted_by_37_s() {
+        let (data, out) = bus_shifted("utc", -37_000_000);
+        let log = out.join("a.mcap");
+        let run = import_ok(&data, &log, &["--sequence", SEQ]);
+        let err = stderr(&run);
+        assert!(
+            err.contains("bus timestamps shifted by +37 s onto the cameras' clock (UTC to TAI)")
+                && err.contains("unshifted, 0 frames fell inside"),
+            "{err}"
+        );
+        let meta = metadata(&log);
+        assert_eq!(meta["bus_clock"], "detected (UTC to TAI)");
+        assert_eq!(meta["bus_clock_offset_s"], "37");
+        assert_eq!(meta["frames_outside_bus_range"], "0");
+        let reference = out.join("reference.mcap");
+        import_ok(&root(), &reference, &["--sequence", SEQ]);
+        let (a, b) = (out.join("a.labelled.mcap"), out.join("ref.labelled.mcap"));
+        label_ok(log.to_str().unwrap(), a.to_str().unwrap(), &[]);
+        label_ok(reference.to_str().unwrap(), b.to_str().unwrap(), &[]);
+        let (got, want) = (labels(&a), labels(&b));
+        assert_eq!(got.len(), 6);
+        assert_eq!(got, want);
+    }
+
+    #[test]
+    fn a_given_bus_clock_offset_is_used_as_it_is() {
+        let (data, out) = bus_shifted("given", -37_000_000);
+        let log = out.join("a.mcap");
+        let run = import_ok(
+            &data,
+            &log,
+            &["--sequence", SEQ, "--bus-clock-offset-s", "37"],
+        );
+        assert!(
+            stderr(&run).contains("bus timestamps shifted by +37 s (--bus-clock-offset-s)"),
+            "{}",
+            stderr(&run)
+        );
+        assert_eq!(metadata(&log)["bus_clock"], "given (--bus-clock-offset-s)");
+        std::fs::remove_file(&log).expect("rm");
+        // A given shift that leaves every frame outside the bus's time range: exit 3.
+        fails_cleanly(
+            &data,
+            &out,
+            &["--sequence", SEQ, "--bus-clock-offset-s", "0"],
+            "20180807145028_bus_signals.json",
+            "shifted by +0 s (--bus-clock-offset-s)",
+        );
+    }
+
+    #[test]
+    fn a_bus_on_an_unrelated_clock_exits_3_naming_both_time_ranges() {
+        let hour_us = 3_600_000_000;
+        let (data, out) = bus_shifted("unrelated", -hour_us);
+        let first_speed = T0_US - 1_000_000 + 7_000 - hour_us as u64;
+        fails_cleanly(
+            &data,
+            &out,
+            &["--sequence", SEQ],
+            "20180807145028_bus_signals.json",
+            &format!(
+                "camera frames' ({}..{} us), unshifted and shifted by +37 s, found {first_speed}..",
+                T0_US,
+                T0_US + 5 * FRAME_US
+            ),
+        );
+    }
+
     #[test]
     fn action_mapping_flags_change_the_actions() {
         let dir = scratch("a2d2-action");
@@ -1453,6 +1587,8 @@ mod model {
             &[
                 "--model",
                 &model("unet_tiny.onnx"),
+                "--engine",
+                "tract",
                 "--write-semantic",
                 "--threads",
                 "2",
@@ -1478,29 +1614,94 @@ mod model {
             .next()
             .unwrap_or_default()
             .to_string();
-        let bytes = std::fs::read(&out).expect("read");
-        let summary = mcap::Summary::read(&bytes)
-            .expect("summary")
-            .expect("has summary");
-        let index = summary
-            .metadata_indexes
-            .iter()
-            .find(|m| m.name == "harl")
-            .expect("harl record");
-        let start = index.offset as usize + 9;
-        let record = mcap::parse_record(
-            mcap::records::op::METADATA,
-            &bytes[start..start + index.length as usize - 9],
-        )
-        .expect("metadata record");
-        let mcap::records::Record::Metadata(meta) = record else {
-            panic!("not metadata")
+        let meta = metadata_record(&out, "harl");
+        assert_eq!(meta.get("model_sha256"), Some(&sha));
+        assert_eq!(meta.get("engine").map(String::as_str), Some("tract"));
+        assert_eq!(meta["engine_choice"], "tract (--engine tract)");
+    }
+
+    /// Issue 9, item 3: `--engine auto` (the default) takes onnxruntime when its
+    /// library is found and loads, and tract otherwise, and says which.
+    #[test]
+    fn auto_takes_tract_without_an_onnxruntime_library_and_when_it_does_not_load() {
+        let dir = scratch("model-auto");
+        let log = unlabelled_log(&dir);
+        let empty_path = dir.join("no-python");
+        std::fs::create_dir_all(&empty_path).expect("mkdir");
+        let run = |out: &std::path::Path, extra: &[&str]| {
+            // No ORT_DYLIB_PATH and no python3 on PATH: nothing to find.
+            std::process::Command::new(env!("CARGO_BIN_EXE_harl"))
+                .args(["label", log.to_str().unwrap(), "-o", out.to_str().unwrap()])
+                .args(["--model", &model("unet_tiny.onnx")])
+                .args(extra)
+                .env("ORT_DYLIB_PATH", "")
+                .env("PATH", &empty_path)
+                .stdin(std::process::Stdio::null())
+                .output()
+                .expect("run harl")
         };
-        assert_eq!(meta.metadata.get("model_sha256"), Some(&sha));
-        assert_eq!(
-            meta.metadata.get("engine").map(String::as_str),
-            Some("tract")
+        let out = dir.join("none.mcap");
+        let done = run(&out, &[]);
+        assert!(done.status.success(), "{}", stderr(&done));
+        assert!(
+            stderr(&done).contains("engine tract (--engine auto: no onnxruntime library found)"),
+            "{}",
+            stderr(&done)
         );
+        let meta = metadata_record(&out, "harl");
+        assert_eq!(meta["engine"], "tract");
+        assert_eq!(labels(&out).len(), 30);
+
+        // A library that is found but does not load: a warning, then tract.
+        let fake = dir.join("libonnxruntime.so.1.32.0");
+        std::fs::write(&fake, b"not a shared library").expect("write");
+        let out = dir.join("broken.mcap");
+        let done = run(&out, &["--ort-lib", fake.to_str().unwrap()]);
+        let err = stderr(&done);
+        assert!(done.status.success(), "{err}");
+        assert!(err.contains("cannot run the model, using tract"), "{err}");
+        assert_eq!(metadata_record(&out, "harl")["engine"], "tract");
+        // Asked for by name, the same library is an error.
+        let out = dir.join("named.mcap");
+        let done = run(
+            &out,
+            &[
+                "--engine",
+                "onnxruntime",
+                "--ort-lib",
+                fake.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(done.status.code(), Some(2), "{}", stderr(&done));
+        assert!(stderr(&done).contains("cannot load"), "{}", stderr(&done));
+        assert!(!out.exists());
+    }
+
+    #[cfg(feature = "onnxruntime")]
+    #[test]
+    fn auto_takes_onnxruntime_when_its_library_is_found() {
+        let Some(lib) = std::env::var_os("ORT_DYLIB_PATH").filter(|l| !l.is_empty()) else {
+            eprintln!(
+                "auto_takes_onnxruntime_when_its_library_is_found: ORT_DYLIB_PATH is not set: the onnxruntime engine is not tested"
+            );
+            return;
+        };
+        let dir = scratch("model-auto-ort");
+        let log = unlabelled_log(&dir);
+        let out = dir.join("out.mcap");
+        let done = label_ok(
+            log.to_str().unwrap(),
+            out.to_str().unwrap(),
+            &["--model", &model("unet_tiny.onnx")],
+        );
+        let meta = metadata_record(&out, "harl");
+        assert_eq!(meta["engine"], "onnxruntime");
+        let choice = format!(
+            "onnxruntime (--engine auto: {} from ORT_DYLIB_PATH)",
+            lib.to_string_lossy()
+        );
+        assert_eq!(meta["engine_choice"], choice);
+        assert!(stderr(&done).contains(&choice), "{}", stderr(&done));
     }
 
     #[test]
@@ -1568,7 +1769,7 @@ mod model {
     fn models_that_break_the_contract_exit_2_naming_the_file() {
         refused(
             "model-bad",
-            &[],
+            &["--engine", "tract"],
             &[
                 (
                     "bad_rgb_input.onnx",

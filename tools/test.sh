@@ -32,7 +32,7 @@ done
 
 ort_lib=$(python3 -c 'import glob, os, onnxruntime; print((glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so.*")) or [""])[0])')
 if [ -n "$ort_lib" ]; then
-  ORT_DYLIB_PATH="$ort_lib" cargo test --locked --features onnxruntime --test tests model
+  ORT_DYLIB_PATH="$ort_lib" cargo test --locked --test tests model
 else
   echo "onnxruntime's shared library was not found: the onnxruntime engine is not tested"
 fi

@@ -112,10 +112,13 @@ struct LabelArgs {
     /// A ResNet18-UNet in ONNX: segments the camera frames of logs without semantic maps.
     #[arg(long)]
     model: Option<PathBuf>,
-    /// The inference engine for --model.
-    #[arg(long, value_enum, default_value = "tract")]
+    /// The inference engine for --model: auto takes onnxruntime when its library is
+    /// found (--ort-lib, $ORT_DYLIB_PATH, or the onnxruntime wheel of python3 on PATH),
+    /// tract otherwise.
+    #[arg(long, value_enum, default_value = "auto")]
     engine: harl::segment::engine::EngineKind,
-    /// The onnxruntime shared library (default: $ORT_DYLIB_PATH), for --engine onnxruntime.
+    /// The onnxruntime shared library (default: $ORT_DYLIB_PATH, else the onnxruntime
+    /// wheel's), for --engine auto and onnxruntime.
     #[arg(long)]
     ort_lib: Option<PathBuf>,
     /// Run the model even when the log has semantic maps.
@@ -130,6 +133,9 @@ struct LabelArgs {
     /// Also write the run's summary as JSON to this file.
     #[arg(long)]
     summary_json: Option<PathBuf>,
+    /// Succeed even when no frame could be labelled (by default that exits 3).
+    #[arg(long)]
+    allow_empty: bool,
 }
 
 struct Bar(indicatif::ProgressBar);
@@ -209,20 +215,24 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         Some(b) => Arc::new(Bar(b.clone())),
         None => Arc::new(Quiet),
     };
-    let write_options = harl::bench::write_options(&config, threads);
+    let write_options = harl::mcap_io::write_options(&config.output, threads);
     let mut model_load_s = None;
+    let mut metadata = std::collections::BTreeMap::new();
+    let mut engine_choice = None;
     let source = match &args.model {
         None => harl::segment::Source::GroundTruth,
         Some(path) => {
             let loading = Instant::now();
-            let (engine, file) =
+            let loaded =
                 harl::segment::engine::load(args.engine, path, &config, args.ort_lib.as_deref())?;
             model_load_s = Some(loading.elapsed().as_secs_f64());
+            metadata.insert("engine_choice".to_string(), loaded.choice.clone());
+            engine_choice = Some(loaded.choice);
             harl::segment::Source::Model(harl::segment::ModelSource {
-                engine: Arc::from(engine),
+                engine: Arc::from(loaded.engine),
                 workers: threads,
                 prefer: args.prefer_model,
-                sha256: file.sha256,
+                sha256: loaded.file.sha256,
                 file: path.display().to_string(),
             })
         }
@@ -236,8 +246,9 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         summary: None,
         source,
         write_semantic: args.write_semantic,
-        metadata: Default::default(),
+        metadata,
         write_options,
+        allow_empty: args.allow_empty,
     };
     let result = harl::files::label_paths(input, &args.output, options, progress);
     if let Some(b) = &bar {
@@ -249,7 +260,11 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         eprintln!("harl: warning: {stopped}");
     }
     if !args.quiet {
-        eprintln!("{}", summary_line(&report, &name, seconds));
+        let mut line = summary_line(&report, &name, seconds);
+        if let Some(choice) = engine_choice {
+            line.push_str(&format!("; engine {choice}"));
+        }
+        eprintln!("{line}");
     }
     if let Some(path) = &args.summary_json {
         let json = harl::bench::report_json(&report, seconds, model_load_s);
@@ -261,7 +276,7 @@ fn label(args: LabelArgs) -> Result<(), Error> {
     Ok(())
 }
 
-fn import(dataset: harl::import::Dataset) -> Result<(), Error> {
+fn import(dataset: harl::import::Dataset) -> Result<(), harl::import::ImportError> {
     let harl::import::Dataset::A2d2(args) = dataset;
     let started = Instant::now();
     let plan = harl::import::a2d2::plan(&args)?;
@@ -303,9 +318,33 @@ fn simulate(args: SimulateArgs) -> Result<(), Error> {
     Ok(())
 }
 
-fn run(cli: Cli) -> Result<(), Error> {
+/// A failure of any command: its one line and exit status.
+struct Failure {
+    message: String,
+    kind: harl::ErrorKind,
+}
+
+impl From<Error> for Failure {
+    fn from(e: Error) -> Self {
+        Self {
+            message: e.to_string(),
+            kind: e.kind(),
+        }
+    }
+}
+
+impl From<harl::import::ImportError> for Failure {
+    fn from(e: harl::import::ImportError) -> Self {
+        Self {
+            message: e.to_string(),
+            kind: e.kind(),
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
-        Command::Label(args) => label(args),
+        Command::Label(args) => Ok(label(args)?),
         Command::Config => {
             print!("{}", Config::default().to_toml());
             Ok(())
@@ -319,15 +358,20 @@ fn run(cli: Cli) -> Result<(), Error> {
             }
             Ok(())
         }
-        Command::Bench(args) => harl::bench::run(&args),
+        Command::Bench(args) => Ok(harl::bench::run(&args)?),
         Command::Synth {
             output,
             frames,
             seed,
             no_semantic,
-        } => harl::synth::write_file(&output, frames, seed, !no_semantic),
-        Command::Import { dataset } => import(dataset),
-        Command::Simulate(args) => simulate(args),
+        } => Ok(harl::synth::write_file(
+            &output,
+            frames,
+            seed,
+            !no_semantic,
+        )?),
+        Command::Import { dataset } => Ok(import(dataset)?),
+        Command::Simulate(args) => Ok(simulate(args)?),
     }
 }
 
@@ -346,7 +390,7 @@ fn main() {
         .without_time()
         .init();
     if let Err(e) = run(cli) {
-        eprintln!("harl: error: {e}");
-        std::process::exit(e.kind().exit_code());
+        eprintln!("harl: error: {}", e.message);
+        std::process::exit(e.kind.exit_code());
     }
 }

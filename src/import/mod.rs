@@ -87,6 +87,9 @@ pub enum ImportError {
     /// Bad flags.
     #[error("{0}")]
     Usage(String),
+    /// Writing the log failed, or another failure of the labeller's library.
+    #[error(transparent)]
+    Harl(#[from] Error),
 }
 
 impl ImportError {
@@ -94,6 +97,7 @@ impl ImportError {
     pub fn kind(&self) -> ErrorKind {
         match self {
             Self::Usage(_) | Self::ClassMap { .. } => ErrorKind::Usage,
+            Self::Harl(e) => e.kind(),
             _ => ErrorKind::BadInput,
         }
     }

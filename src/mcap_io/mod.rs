@@ -1,10 +1,13 @@
 //! MCAP in and out: a streaming record reader over any byte source ([`reader`]) and a
-//! copy-through writer that adds harl's channels ([`writer`]).
+//! copy-through writer that adds harl's channels ([`writer`]), and the writer options
+//! every log harl writes shares ([`write_options`]).
 
 mod lengths;
+pub mod options;
 pub mod reader;
 pub mod summary;
 pub mod writer;
 
+pub use options::write_options;
 pub use reader::{Item, ReadError, RecordReader};
 pub use writer::LogWriter;

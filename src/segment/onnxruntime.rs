@@ -13,12 +13,18 @@ pub fn load(
 ) -> Result<Box<dyn super::engine::Engine>, super::engine::ModelError> {
     Err(super::engine::ModelError::new(
         path,
-        "this harl was built without the onnxruntime engine: build with `--features onnxruntime`, or use --engine tract",
+        "this harl was built without the onnxruntime engine (cargo feature `onnxruntime`): build with it, or use --engine tract",
     ))
 }
 
+/// Loads the onnxruntime library (once per process): whether `--engine auto` can use it.
+#[cfg(not(feature = "onnxruntime"))]
+pub fn init_library(_library: &std::path::Path) -> Result<(), String> {
+    Err("this harl was built without the onnxruntime engine (cargo feature `onnxruntime`)".into())
+}
+
 #[cfg(feature = "onnxruntime")]
-pub use with_ort::load;
+pub use with_ort::{init_library, load};
 
 #[cfg(feature = "onnxruntime")]
 mod with_ort {
@@ -77,6 +83,11 @@ mod with_ort {
     /// `found` fits `want` where the model declares a dimension (negative: dynamic).
     fn fits(found: &[i64], want: &[i64]) -> bool {
         found.len() == want.len() && found.iter().zip(want).all(|(f, w)| f == w || *f < 0)
+    }
+
+    /// Loads the onnxruntime library (once per process): whether `--engine auto` can use it.
+    pub fn init_library(library: &Path) -> Result<(), String> {
+        init(Some(library)).map(|_| ())
     }
 
     /// Loads and checks a model with onnxruntime.

@@ -68,16 +68,6 @@ fn descriptor_set(schema: &str) -> &'static [u8] {
     }
 }
 
-/// The mcap options of simulator logs.
-pub fn write_options() -> mcap::WriteOptions {
-    mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
-        .compression_level(3)
-        .compression_threads(0)
-        .chunk_size(Some(1024 * 1024))
-        .library(concat!("harl ", env!("CARGO_PKG_VERSION")))
-}
-
 /// The png of a SIZE x SIZE grey image.
 pub fn png(grey: &[u8]) -> Result<Vec<u8>, image::ImageError> {
     let mut out = Vec::with_capacity(16 * 1024);
@@ -130,7 +120,9 @@ impl<W: Write + Seek> SimLog<W> {
     /// A log written to `out`; `file` names it in errors.
     pub fn new(out: W, file: &str) -> Result<Self, SimError> {
         let fail = |e: mcap::McapError| SimError::write(file, e);
-        let mut writer = write_options().create(out).map_err(fail)?;
+        let mut writer = crate::mcap_io::write_options(&crate::config::Output::default(), 1)
+            .create(out)
+            .map_err(fail)?;
         let mut channels = [0u16; TOPICS.len()];
         let mut schemas: BTreeMap<&str, u16> = BTreeMap::new();
         for (k, (_, topic, schema)) in TOPICS.iter().enumerate() {
