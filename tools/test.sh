@@ -4,8 +4,8 @@
 #   2. the harl binary, then the public Python mcap reader decoding harl's output
 #      (full and sidecar) and comparing every label with the Python peer;
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
-#   4. cargo test: unit tests and the integration tests on the fixture logs; then the
-#      model tests again with the onnxruntime engine, loading the wheel's library.
+#   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
+#      unit tests and the integration tests on the fixture logs; the trainer's crate.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,3 +37,4 @@ else
   echo "onnxruntime's shared library was not found: the onnxruntime engine is not tested"
 fi
 cargo test --locked
+cargo test --locked -p harl-train

@@ -1,0 +1,12 @@
+//! # harl-train: offline RL on harl-labelled logs
+//!
+//! The trainer's crate, beside the labeller in one cargo workspace so that building
+//! `harl` never compiles the training stack. It depends on the labeller's library
+//! (decoding, preprocessing, the simulator) and never the other way.
+//!
+//! - [`dataset`]: labelled logs to (s, a, r, s') [`dataset::Transition`]s, streamed, with
+//!   episodes ended by the simulator's markers, collisions and time gaps.
+
+#![deny(missing_docs)]
+
+pub mod dataset;
