@@ -1,7 +1,7 @@
 //! The onnxruntime engine, behind the `onnxruntime` cargo feature: the `ort` crate with
 //! the shared library loaded at run time (for example the `libonnxruntime.so.1.32.0`
-//! that the onnxruntime wheel ships in its `capi/` folder), found through `--ort-lib` or
-//! the `ORT_DYLIB_PATH` environment variable.
+//! that the onnxruntime wheel ships in its `capi/` folder), found by
+//! `engine::find_ort_library` (`--ort-lib`, `ORT_DYLIB_PATH`, the wheel).
 
 /// Loads a model with onnxruntime.
 #[cfg(not(feature = "onnxruntime"))]
@@ -44,19 +44,18 @@ mod with_ort {
         if let Some(e) = current.as_ref() {
             return Ok(e.clone());
         }
-        let lib = match library {
-            Some(p) => p.to_path_buf(),
-            None => std::env::var_os("ORT_DYLIB_PATH")
-                .map(std::path::PathBuf::from)
-                .ok_or("no onnxruntime library: give --ort-lib PATH or set ORT_DYLIB_PATH (for example the libonnxruntime.so.1.32.0 in the onnxruntime wheel's capi/ folder)")?,
-        };
+        // The caller found the library (`engine::find_ort_library`): the one place that
+        // looks at --ort-lib, ORT_DYLIB_PATH and the wheel.
+        let lib = library.ok_or(
+            "no onnxruntime library: give --ort-lib PATH, set ORT_DYLIB_PATH, or pip install onnxruntime (its wheel's capi/libonnxruntime.so.* is found through python3)",
+        )?;
         if !lib.exists() {
             return Err(format!(
                 "onnxruntime library {} does not exist",
                 lib.display()
             ));
         }
-        let built = ort::init_from(&lib)
+        let built = ort::init_from(lib)
             .map_err(|e| format!("cannot load {}: {e}", lib.display()))?
             .with_name("harl")
             .build()
