@@ -114,6 +114,9 @@ pub struct DatasetReport {
     pub episodes: BTreeMap<End, u64>,
     /// Frames that gave no transition, by reason.
     pub skipped: BTreeMap<String, u64>,
+    /// The simulator seeds of the logs that `harl simulate` made (their `harl.simulate`
+    /// metadata): the collision test keeps clear of them.
+    pub sim_seeds: std::collections::BTreeSet<u64>,
 }
 
 impl DatasetReport {
@@ -306,6 +309,13 @@ impl<'a> DatasetReader<'a> {
                     };
                     if let Some(kind) = kind {
                         channels.insert(id, kind);
+                    }
+                }
+                Item::Metadata { name, metadata } => {
+                    if name == "harl.simulate"
+                        && let Some(seed) = metadata.get("seed").and_then(|s| s.parse().ok())
+                    {
+                        self.report.sim_seeds.insert(seed);
                     }
                 }
                 Item::Message { header, data } => {

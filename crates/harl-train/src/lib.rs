@@ -9,4 +9,13 @@
 
 #![deny(missing_docs)]
 
+pub mod algo;
+pub mod attention;
+pub mod cache;
 pub mod dataset;
+pub mod encoder;
+pub mod eval;
+pub mod features;
+pub mod fit;
+pub mod nets;
+pub mod pretrain;

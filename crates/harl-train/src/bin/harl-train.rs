@@ -1,10 +1,17 @@
 //! `harl-train`: offline RL on labelled logs. Parses flags, calls the library, maps
-//! errors to exit statuses (0 ok, 2 usage, 3 bad input).
+//! errors to exit statuses (0 ok, 1 the run's own files, 2 usage, 3 bad input).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use clap::{Parser, Subcommand};
+use clap::{Parser, Subcommand, ValueEnum};
+use harl::sim::{Occlusion, Traffic};
+use harl_train::algo::AlgoKind;
 use harl_train::dataset::{DatasetOptions, DatasetReader};
+use harl_train::encoder::EncoderConfig;
+use harl_train::eval::{self, Policy, Report, Setting};
+use harl_train::features::{self, Featurizer};
+use harl_train::fit::{self, FitOptions, Prepared};
+use harl_train::pretrain::{self, PretrainOptions};
 
 #[derive(Parser)]
 #[command(
@@ -32,16 +39,273 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Pretrain the frame encoder as an autoencoder on the logs' frames.
+    Encoder {
+        /// Labelled logs.
+        #[arg(long, required = true, num_args = 1..)]
+        data: Vec<PathBuf>,
+        /// ENC_DIR: encoder.safetensors, config.toml, metrics.jsonl.
+        #[arg(long)]
+        out: PathBuf,
+        /// Gradient steps.
+        #[arg(long, default_value_t = PretrainOptions::default().steps)]
+        steps: u64,
+        /// Frames per step.
+        #[arg(long, default_value_t = PretrainOptions::default().batch_size)]
+        batch_size: usize,
+        /// Channels of the stem and the blocks (ResNet18: 64).
+        #[arg(long, default_value_t = EncoderConfig::default().width)]
+        width: usize,
+        /// Seed of the initialisation and the sampling.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// A gap between labelled frames longer than this ends an episode (seconds).
+        #[arg(long, default_value_t = 1.0)]
+        gap_s: f64,
+    },
+    /// Train a policy on labelled logs through a pretrained encoder.
+    Fit {
+        /// The algorithm.
+        #[arg(long, value_enum)]
+        algo: Algo,
+        /// Labelled logs.
+        #[arg(long, required = true, num_args = 1..)]
+        data: Vec<PathBuf>,
+        /// ENC_DIR from `harl-train encoder`.
+        #[arg(long)]
+        encoder: PathBuf,
+        /// The run's directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Gradient steps.
+        #[arg(long, default_value_t = 100_000)]
+        steps: u64,
+        /// Transitions per step.
+        #[arg(long, default_value_t = 256)]
+        batch_size: usize,
+        /// Seed of the networks, the split, UDS and the sampler.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// UDS baseline: this share of whole episodes relabelled with zero reward.
+        #[arg(long, num_args = 0..=1, default_missing_value = "0.5")]
+        uds: Option<f64>,
+        /// Train on the plain cube (no boost by the class masks).
+        #[arg(long)]
+        no_attention: bool,
+        /// Continue the run in --out from its last checkpoint.
+        #[arg(long)]
+        resume: bool,
+        /// Share of episodes held out for the TD error.
+        #[arg(long, default_value_t = 0.1)]
+        heldout: f64,
+        /// A metrics line every this many steps.
+        #[arg(long, default_value_t = 1000)]
+        log_every: u64,
+        /// A checkpoint every this many steps.
+        #[arg(long, default_value_t = 10_000)]
+        checkpoint_every: u64,
+        /// The feature cache (default: $HARL_CACHE_DIR, $XDG_CACHE_HOME/harl-train or
+        /// ~/.cache/harl-train).
+        #[arg(long)]
+        cache: Option<PathBuf>,
+        /// A gap between labelled frames longer than this ends an episode (seconds).
+        #[arg(long, default_value_t = 1.0)]
+        gap_s: f64,
+    },
+    /// The collision test: the policy drives the simulator.
+    Eval {
+        /// The policy's directory (`harl-train fit --out`).
+        #[arg(long)]
+        policy: PathBuf,
+        /// Episodes per setting.
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        /// Traffic levels (default: all three).
+        #[arg(long, value_enum)]
+        traffic: Vec<Traffic>,
+        /// Occlusions (default: both).
+        #[arg(long, value_enum)]
+        occlusion: Vec<Occlusion>,
+        /// Seed of the episodes (must differ from the training logs').
+        #[arg(long, default_value_t = eval::DEFAULT_SEED)]
+        seed: u64,
+        /// Write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
-fn dataset(data: &[PathBuf], gap_s: f64, json: bool) -> Result<(), (String, i32)> {
+/// `--algo`.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum Algo {
+    /// Implicit Q-learning.
+    Iql,
+    /// Behaviour cloning.
+    Bc,
+}
+
+type Failure = (String, i32);
+
+fn bar(total: u64, unit: &str) -> indicatif::ProgressBar {
+    let style = indicatif::ProgressStyle::with_template(&format!(
+        "{{elapsed_precise}} {{msg}} [{{bar:30}}] {{pos}}/{{len}} {unit}, ETA {{eta}}"
+    ))
+    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+    .progress_chars("=> ");
+    let bar = indicatif::ProgressBar::new(total).with_style(style);
+    bar.set_draw_target(indicatif::ProgressDrawTarget::stderr_with_hz(5));
+    bar
+}
+
+fn dataset_options(gap_s: f64) -> Result<DatasetOptions, Failure> {
     if !(gap_s.is_finite() && gap_s > 0.0) {
         return Err((format!("--gap-s: expected seconds > 0, found {gap_s}"), 2));
     }
-    let options = DatasetOptions {
+    Ok(DatasetOptions {
         gap_s,
         ..DatasetOptions::default()
+    })
+}
+
+fn encoder_cmd(data: &[PathBuf], options: &PretrainOptions, gap_s: f64) -> Result<(), Failure> {
+    let dataset = dataset_options(gap_s)?;
+    let bar = bar(options.steps, "steps");
+    bar.set_message("encoder");
+    let summary = pretrain::pretrain(data, &dataset, options, &mut |s| bar.set_position(s))
+        .map_err(|e| (e.to_string(), e.exit_code()))?;
+    bar.finish_and_clear();
+    println!(
+        "harl-train: encoder in {}: {} steps on {} frames read, reconstruction loss {:.4} -> {:.4}, {:.0} s",
+        options.out.display(),
+        summary.steps,
+        summary.frames_read,
+        summary.first_loss,
+        summary.last_loss,
+        summary.wall_s
+    );
+    Ok(())
+}
+
+fn prepare(
+    data: &[PathBuf],
+    encoder: &Path,
+    attention: bool,
+    cache: Option<PathBuf>,
+    dataset: &DatasetOptions,
+) -> Result<Prepared, Failure> {
+    let featurizer =
+        Featurizer::load(encoder, attention, dataset.config.clone()).map_err(|e| (e, 2))?;
+    let dir = cache.unwrap_or_else(harl_train::cache::default_dir);
+    let bar = bar(0, "frames");
+    bar.set_message("features");
+    let mut n = 0;
+    let metas = features::entries(data, &featurizer, dataset, &dir, &mut |_, k| {
+        n += k;
+        bar.set_length(n);
+        bar.set_position(n);
+    })
+    .map_err(|e| (e.to_string(), e.exit_code()))?;
+    bar.finish_and_clear();
+    let mut sim_seeds: Vec<u64> = metas
+        .iter()
+        .filter_map(|m| m.report.get("sim_seeds"))
+        .filter_map(|v| v.as_array())
+        .flatten()
+        .filter_map(serde_json::Value::as_u64)
+        .collect();
+    sim_seeds.sort_unstable();
+    sim_seeds.dedup();
+    let set = harl_train::cache::FeatureSet::open(&dir, metas).map_err(|e| (e.to_string(), 1))?;
+    Ok(Prepared {
+        set,
+        encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
+        encoder_dir: encoder.to_path_buf(),
+        attention,
+        data: data.iter().map(|p| p.display().to_string()).collect(),
+        sim_seeds,
+    })
+}
+
+fn fit_cmd(
+    data: &[PathBuf],
+    encoder: &Path,
+    options: &FitOptions,
+    attention: bool,
+    cache: Option<PathBuf>,
+    gap_s: f64,
+) -> Result<(), Failure> {
+    options.validate().map_err(|e| (e, 2))?;
+    let dataset = dataset_options(gap_s)?;
+    let prepared = prepare(data, encoder, attention, cache, &dataset)?;
+    let bar = bar(options.steps, "steps");
+    bar.set_message(options.algo.name());
+    let summary = fit::fit(options, &prepared, &mut |s| bar.set_position(s))
+        .map_err(|e| (e.to_string(), e.exit_code()))?;
+    bar.finish_and_clear();
+    println!(
+        "harl-train: {} in {}: {} steps on {} transitions of {} episodes, {:.0} steps/s{}",
+        summary.algo,
+        options.out.display(),
+        summary.steps,
+        summary.transitions,
+        summary.episodes,
+        summary.steps_per_s,
+        summary
+            .td_error_heldout
+            .map_or_else(String::new, |td| format!(", held-out TD error {td:.4}"))
+    );
+    Ok(())
+}
+
+fn eval_cmd(
+    dir: &Path,
+    episodes: u64,
+    traffic: &[Traffic],
+    occlusion: &[Occlusion],
+    seed: u64,
+    json: Option<&Path>,
+) -> Result<(), Failure> {
+    if episodes == 0 {
+        return Err(("--episodes: expected at least 1".into(), 2));
+    }
+    let harl = harl::Config::default();
+    let policy = Policy::load(dir, harl.clone()).map_err(|e| (e, 2))?;
+    eval::check_seed(&policy.config, seed, dir).map_err(|e| (e, 2))?;
+    let settings: Vec<Setting> = eval::all_settings()
+        .into_iter()
+        .filter(|s| traffic.is_empty() || traffic.contains(&s.traffic))
+        .filter(|s| occlusion.is_empty() || occlusion.contains(&s.occlusion))
+        .collect();
+    let bar = bar(episodes * settings.len() as u64, "episodes");
+    bar.set_message("collision test");
+    let started = std::time::Instant::now();
+    let cells = settings
+        .iter()
+        .map(|&s| eval::run_setting(&policy, &harl, s, episodes, seed, &mut || bar.inc(1)))
+        .collect();
+    bar.finish_and_clear();
+    let report = Report {
+        policy: eval::policy_name(dir),
+        seed,
+        cells,
     };
+    print!("{}", eval::table(&report));
+    if let Some(path) = json {
+        let text = serde_json::to_vec_pretty(&report).map_err(|e| (e.to_string(), 1))?;
+        fit::write_atomic(path, &text).map_err(|e| (e.to_string(), e.exit_code()))?;
+    }
+    println!(
+        "harl-train: eval of {}: {} episodes in {} settings, {:.0} s",
+        dir.display(),
+        episodes * settings.len() as u64,
+        settings.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn dataset(data: &[PathBuf], gap_s: f64, json: bool) -> Result<(), Failure> {
+    let options = dataset_options(gap_s)?;
     let mut reader = DatasetReader::new(&options);
     for path in data {
         let name = path.display().to_string();
@@ -96,6 +360,77 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dataset { data, gap_s, json } => dataset(&data, gap_s, json),
+        Command::Encoder {
+            data,
+            out,
+            steps,
+            batch_size,
+            width,
+            seed,
+            gap_s,
+        } => {
+            let options = PretrainOptions {
+                config: EncoderConfig {
+                    width,
+                    ..EncoderConfig::default()
+                },
+                steps,
+                batch_size,
+                seed,
+                out,
+                ..PretrainOptions::default()
+            };
+            encoder_cmd(&data, &options, gap_s)
+        }
+        Command::Fit {
+            algo,
+            data,
+            encoder,
+            out,
+            steps,
+            batch_size,
+            seed,
+            uds,
+            no_attention,
+            resume,
+            heldout,
+            log_every,
+            checkpoint_every,
+            cache,
+            gap_s,
+        } => {
+            let options = FitOptions {
+                algo: match algo {
+                    Algo::Iql => AlgoKind::Iql,
+                    Algo::Bc => AlgoKind::Bc,
+                },
+                steps,
+                batch_size,
+                seed,
+                uds,
+                heldout,
+                log_every,
+                checkpoint_every,
+                resume,
+                out,
+            };
+            fit_cmd(&data, &encoder, &options, !no_attention, cache, gap_s)
+        }
+        Command::Eval {
+            policy,
+            episodes,
+            traffic,
+            occlusion,
+            seed,
+            json,
+        } => eval_cmd(
+            &policy,
+            episodes,
+            &traffic,
+            &occlusion,
+            seed,
+            json.as_deref(),
+        ),
     };
     if let Err((message, code)) = result {
         eprintln!("harl-train: error: {message}");

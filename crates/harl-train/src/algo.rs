@@ -1,0 +1,321 @@
+//! Offline RL algorithms behind one seam: [`Algorithm`] takes batches of transitions and
+//! updates its networks; every algorithm ends in an [`Actor`] whose mean is the policy.
+//!
+//! - [`Iql`]: implicit Q-learning. The defaults are the reference implementation's
+//!   (Kostrikov et al., 2021, its MuJoCo settings): expectile 0.7, temperature 3.0,
+//!   advantage weights clipped at 100, twin Q with a soft target (0.005), discount 0.99,
+//!   2x256 MLPs, Adam 3e-4 for all three networks and a cosine decay of the actor's rate
+//!   over the run. Each step updates V, then the actor, then Q, then the target, as the
+//!   reference does.
+//! - [`Bc`]: behaviour cloning, the actor's log-likelihood of the logged action: the
+//!   floor any offline RL result must clear.
+//!
+//! CQL, BPPO and TD3+BC implement the same trait.
+
+use std::path::Path;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+
+use crate::nets::{Actor, Critic, Mlp, scalar, soft_update};
+
+/// One batch of transitions, on the plain (no autodiff) device.
+pub struct Batch {
+    /// States, [B, D] (normalised features).
+    pub obs: Tensor<2>,
+    /// Actions, [B, 1].
+    pub action: Tensor<2>,
+    /// Rewards (scaled), [B, 1].
+    pub reward: Tensor<2>,
+    /// Next states, [B, D].
+    pub next: Tensor<2>,
+    /// 1 where the next state may be bootstrapped from, 0 at a terminal, [B, 1].
+    pub mask: Tensor<2>,
+}
+
+/// Named losses and figures of one step.
+pub type Losses = Vec<(&'static str, f64)>;
+
+/// Which algorithm (`--algo`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AlgoKind {
+    /// Implicit Q-learning.
+    Iql,
+    /// Behaviour cloning.
+    Bc,
+}
+
+impl AlgoKind {
+    /// The flag value.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Iql => "iql",
+            Self::Bc => "bc",
+        }
+    }
+}
+
+/// Hyper-parameters (written into the run's config.toml).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Hyper {
+    /// Adam's learning rate, every network.
+    pub learning_rate: f64,
+    /// Discount.
+    pub discount: f64,
+    /// Soft target update rate.
+    pub tau: f64,
+    /// IQL: expectile of the value regression.
+    pub expectile: f64,
+    /// IQL: inverse temperature of the advantage weights.
+    pub temperature: f64,
+    /// IQL: advantage weights are clipped at this.
+    pub max_weight: f64,
+    /// Steps of the run (the actor's cosine schedule spans them).
+    pub steps: u64,
+}
+
+impl Default for Hyper {
+    fn default() -> Self {
+        Self {
+            learning_rate: 3e-4,
+            discount: 0.99,
+            tau: 0.005,
+            expectile: 0.7,
+            temperature: 3.0,
+            max_weight: 100.0,
+            steps: 100_000,
+        }
+    }
+}
+
+/// What every algorithm offers the run loop.
+pub trait Algorithm {
+    /// One gradient step on `batch` (step numbers from 0).
+    fn update(&mut self, batch: &Batch, step: u64) -> Losses;
+    /// The mean squared TD error of the critic on `batch` (None without a critic).
+    fn td_error(&self, batch: &Batch) -> Option<f64>;
+    /// The policy.
+    fn actor(&self) -> &Actor;
+    /// Writes every network and optimizer state under `dir`.
+    fn save(&self, dir: &Path) -> Result<(), String>;
+    /// Reads what [`Algorithm::save`] wrote.
+    fn load(&mut self, dir: &Path) -> Result<(), String>;
+}
+
+/// A new algorithm of `kind` for states of `dim` floats.
+pub fn build(kind: AlgoKind, dim: usize, hyper: &Hyper, device: &Device) -> Box<dyn Algorithm> {
+    match kind {
+        AlgoKind::Iql => Box::new(Iql::new(dim, hyper.clone(), device)),
+        AlgoKind::Bc => Box::new(Bc::new(dim, hyper.clone(), device)),
+    }
+}
+
+fn adam() -> ModuleOptimizer {
+    AdamConfig::new().with_epsilon(1e-8).init()
+}
+
+fn cosine(lr: f64, step: u64, steps: u64) -> f64 {
+    let t = (step as f64 / steps.max(1) as f64).min(1.0);
+    lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+}
+
+fn save_module<M: Module>(m: &M, path: &Path) -> Result<(), String> {
+    m.clone()
+        .save_file(path)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn load_module<M: Module>(m: M, path: &Path) -> Result<M, String> {
+    m.try_load_file(path)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn load_optimizer(o: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer, String> {
+    o.load(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn save_optimizer(o: &ModuleOptimizer, path: &Path) -> Result<(), String> {
+    o.save(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Implicit Q-learning.
+pub struct Iql {
+    critic: Critic,
+    target: Critic,
+    value: Mlp,
+    actor: Actor,
+    opt_critic: ModuleOptimizer,
+    opt_value: ModuleOptimizer,
+    opt_actor: ModuleOptimizer,
+    hyper: Hyper,
+}
+
+impl Iql {
+    /// Fresh networks for states of `dim` floats, drawn from the device's generator.
+    pub fn new(dim: usize, hyper: Hyper, device: &Device) -> Self {
+        let ad = device.clone().autodiff();
+        let critic = Critic::new(dim, &ad);
+        Self {
+            target: critic.valid(),
+            critic,
+            value: Mlp::new(dim, 1, &ad),
+            actor: Actor::new(dim, &ad),
+            opt_critic: adam(),
+            opt_value: adam(),
+            opt_actor: adam(),
+            hyper,
+        }
+    }
+}
+
+impl Algorithm for Iql {
+    fn update(&mut self, b: &Batch, step: u64) -> Losses {
+        let h = &self.hyper;
+        let (tq1, tq2) = self.target.forward(b.obs.clone(), b.action.clone());
+        let q = tq1.min_pair(tq2);
+
+        // V: expectile regression towards min Q of the target.
+        let v = self.value.forward(b.obs.clone().autodiff());
+        let diff = q.clone().autodiff() - v;
+        let weight = diff
+            .clone()
+            .lower_elem(0.0)
+            .float()
+            .mul_scalar(1.0 - 2.0 * h.expectile)
+            .add_scalar(h.expectile);
+        let value_loss = (weight * diff.powi_scalar(2)).mean();
+        let grads = GradientsParams::from_grads(value_loss.backward(), &self.value);
+        self.value = self
+            .opt_value
+            .step(h.learning_rate, self.value.clone(), grads);
+        let value = self.value.valid();
+
+        // Actor: advantage-weighted log-likelihood.
+        let v = value.forward(b.obs.clone());
+        let adv = q.clone() - v;
+        let w = adv.mul_scalar(h.temperature).exp().clamp_max(h.max_weight);
+        let logp = self
+            .actor
+            .log_prob(b.obs.clone().autodiff(), b.action.clone().autodiff());
+        let actor_loss = -(w.clone().autodiff() * logp).mean();
+        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
+        let lr = cosine(h.learning_rate, step, h.steps);
+        self.actor = self.opt_actor.step(lr, self.actor.clone(), grads);
+
+        // Q: towards r + discount * V(s').
+        let next_v = value.forward(b.next.clone());
+        let target = b.reward.clone() + b.mask.clone().mul(next_v).mul_scalar(h.discount);
+        let target = target.autodiff();
+        let (q1, q2) = self
+            .critic
+            .forward(b.obs.clone().autodiff(), b.action.clone().autodiff());
+        let q_mean = q1.clone().mean();
+        let critic_loss =
+            ((q1 - target.clone()).powi_scalar(2) + (q2 - target).powi_scalar(2)).mean();
+        let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critic);
+        self.critic = self
+            .opt_critic
+            .step(h.learning_rate, self.critic.clone(), grads);
+        self.target = soft_update(self.target.clone(), &self.critic, h.tau);
+
+        vec![
+            (
+                "critic_loss",
+                scalar(critic_loss.detach().without_autodiff()),
+            ),
+            ("value_loss", scalar(value_loss.detach().without_autodiff())),
+            ("actor_loss", scalar(actor_loss.detach().without_autodiff())),
+            ("q_mean", scalar(q_mean.detach().without_autodiff())),
+            ("adv_weight_mean", scalar(w.mean())),
+        ]
+    }
+
+    fn td_error(&self, b: &Batch) -> Option<f64> {
+        let critic = self.critic.valid();
+        let value = self.value.valid();
+        let next_v = value.forward(b.next.clone());
+        let target = b.reward.clone() + b.mask.clone().mul(next_v).mul_scalar(self.hyper.discount);
+        let (q1, q2) = critic.forward(b.obs.clone(), b.action.clone());
+        let q = q1.min_pair(q2);
+        Some(scalar((q - target).powi_scalar(2).mean()))
+    }
+
+    fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    fn save(&self, dir: &Path) -> Result<(), String> {
+        save_module(&self.critic, &dir.join("critic.bpk"))?;
+        save_module(&self.target, &dir.join("target.bpk"))?;
+        save_module(&self.value, &dir.join("value.bpk"))?;
+        save_module(&self.actor, &dir.join("actor.bpk"))?;
+        save_optimizer(&self.opt_critic, &dir.join("critic.adam.bpk"))?;
+        save_optimizer(&self.opt_value, &dir.join("value.adam.bpk"))?;
+        save_optimizer(&self.opt_actor, &dir.join("actor.adam.bpk"))
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<(), String> {
+        self.critic = load_module(self.critic.clone(), &dir.join("critic.bpk"))?;
+        self.target = load_module(self.target.clone(), &dir.join("target.bpk"))?;
+        self.value = load_module(self.value.clone(), &dir.join("value.bpk"))?;
+        self.actor = load_module(self.actor.clone(), &dir.join("actor.bpk"))?;
+        self.opt_critic = load_optimizer(adam(), &dir.join("critic.adam.bpk"))?;
+        self.opt_value = load_optimizer(adam(), &dir.join("value.adam.bpk"))?;
+        self.opt_actor = load_optimizer(adam(), &dir.join("actor.adam.bpk"))?;
+        Ok(())
+    }
+}
+
+/// Behaviour cloning: maximum likelihood of the logged actions.
+pub struct Bc {
+    actor: Actor,
+    opt: ModuleOptimizer,
+    hyper: Hyper,
+}
+
+impl Bc {
+    /// A fresh actor for states of `dim` floats.
+    pub fn new(dim: usize, hyper: Hyper, device: &Device) -> Self {
+        Self {
+            actor: Actor::new(dim, &device.clone().autodiff()),
+            opt: adam(),
+            hyper,
+        }
+    }
+}
+
+impl Algorithm for Bc {
+    fn update(&mut self, b: &Batch, _step: u64) -> Losses {
+        let logp = self
+            .actor
+            .log_prob(b.obs.clone().autodiff(), b.action.clone().autodiff());
+        let loss = -logp.mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &self.actor);
+        self.actor = self
+            .opt
+            .step(self.hyper.learning_rate, self.actor.clone(), grads);
+        vec![("actor_loss", scalar(loss.detach().without_autodiff()))]
+    }
+
+    fn td_error(&self, _b: &Batch) -> Option<f64> {
+        None
+    }
+
+    fn actor(&self) -> &Actor {
+        &self.actor
+    }
+
+    fn save(&self, dir: &Path) -> Result<(), String> {
+        save_module(&self.actor, &dir.join("actor.bpk"))?;
+        save_optimizer(&self.opt, &dir.join("actor.adam.bpk"))
+    }
+
+    fn load(&mut self, dir: &Path) -> Result<(), String> {
+        self.actor = load_module(self.actor.clone(), &dir.join("actor.bpk"))?;
+        self.opt = load_optimizer(adam(), &dir.join("actor.adam.bpk"))?;
+        Ok(())
+    }
+}

@@ -1,0 +1,303 @@
+//! The collision test (`harl-train eval`): a trained policy drives harl's simulator
+//! through its library API, seeing what it trained on (the rendered grey frame through
+//! the UNet's preprocessing, the semantic map, the encoder with the policy's attention
+//! setting, the speed, normalised as in training), N episodes per traffic level and
+//! occlusion.
+//!
+//! Episodes run in lanes side by side so that one encoder pass serves several
+//! simulators; an episode depends only on (setting, seed, index), so the lanes change
+//! nothing but the speed.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+use harl::Config;
+use harl::segment::preprocess::{Grey, normalised_input};
+use harl::sim::{Occlusion, Outcome, ScenarioOptions, Sim, Traffic};
+
+use crate::features::{Featurizer, Frame};
+use crate::fit::{POLICY_FORMAT, PolicyConfig};
+use crate::nets::{Actor, matrix, values};
+
+/// Episodes run side by side.
+pub const LANES: usize = 8;
+
+/// A trained policy, ready to act.
+pub struct Policy {
+    /// Its configuration.
+    pub config: PolicyConfig,
+    actor: Actor,
+    featurizer: Featurizer,
+    device: Device,
+}
+
+impl Policy {
+    /// Loads DIR (`harl-train fit` output).
+    pub fn load(dir: &Path, harl: Config) -> Result<Self, String> {
+        let cp = dir.join("config.toml");
+        let text = std::fs::read_to_string(&cp).map_err(|e| {
+            format!(
+                "{}: cannot read: {e} (expected a directory written by `harl-train fit`)",
+                cp.display()
+            )
+        })?;
+        let format: toml::Table = toml::from_str(&text).map_err(|e| {
+            format!(
+                "{}: expected a policy configuration, found {}",
+                cp.display(),
+                e.message()
+            )
+        })?;
+        let found = format.get("format").and_then(toml::Value::as_integer);
+        if found != Some(i64::from(POLICY_FORMAT)) {
+            return Err(format!(
+                "{}: expected policy format {POLICY_FORMAT}, found {} (written by another version of harl-train)",
+                cp.display(),
+                found.map_or_else(|| "none".to_string(), |f| f.to_string())
+            ));
+        }
+        let config: PolicyConfig =
+            toml::from_str(&text).map_err(|e| format!("{}: {}", cp.display(), e.message()))?;
+        let featurizer = Featurizer::load(&dir.join("encoder"), config.attention, harl)?;
+        if featurizer.encoder_sha256 != config.encoder_sha256 {
+            return Err(format!(
+                "{}: expected the encoder the policy trained with (sha256 {}), found {}",
+                dir.join("encoder").display(),
+                config.encoder_sha256,
+                featurizer.encoder_sha256
+            ));
+        }
+        if featurizer.dim() != config.feature_dim {
+            return Err(format!(
+                "{}: expected features of {} floats, the encoder gives {}",
+                cp.display(),
+                config.feature_dim,
+                featurizer.dim()
+            ));
+        }
+        let device = Device::flex();
+        let mut actor = Actor::new(config.feature_dim, &device);
+        let wp = dir.join("policy.safetensors");
+        let mut store = SafetensorsStore::from_file(&wp);
+        let applied = actor
+            .load_from(&mut store)
+            .map_err(|e| format!("{}: {e}", wp.display()))?;
+        if !applied.missing.is_empty() {
+            return Err(format!(
+                "{}: expected the policy's weights, found none for {}",
+                wp.display(),
+                applied
+                    .missing
+                    .iter()
+                    .map(|(p, _)| p.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ));
+        }
+        Ok(Self {
+            config,
+            actor: actor.valid(),
+            featurizer,
+            device,
+        })
+    }
+
+    /// The actions for a batch of frames.
+    pub fn act(&self, frames: &[Frame<'_>]) -> Vec<f64> {
+        let d = self.config.feature_dim;
+        let mut rows = self.featurizer.rows(frames);
+        for row in rows.chunks_exact_mut(d) {
+            self.config.normalisation.apply(row);
+        }
+        let mean = self.actor.mean(matrix(rows, d, &self.device));
+        values(mean).into_iter().map(f64::from).collect()
+    }
+}
+
+/// One traffic level and occlusion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Setting {
+    /// Pedestrian traffic.
+    pub traffic: Traffic,
+    /// The occluder.
+    pub occlusion: Occlusion,
+}
+
+/// What the test found for one setting.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Cell {
+    /// `low`, `medium` or `high`.
+    pub traffic: String,
+    /// `partial` or `full`.
+    pub occlusion: String,
+    /// Episodes run.
+    pub episodes: u64,
+    /// Share that reached the goal.
+    pub success: f64,
+    /// Share that hit a pedestrian.
+    pub collision: f64,
+    /// Share that ran out of time.
+    pub timeout: f64,
+    /// Mean stopping distance over the episodes where the ego stopped for the scripted
+    /// pedestrian, m; None when it never did.
+    pub stopping_distance_m: Option<f64>,
+}
+
+/// The test's whole result (`--json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Report {
+    /// The policy directory.
+    pub policy: String,
+    /// The seed of the episodes.
+    pub seed: u64,
+    /// One per setting.
+    pub cells: Vec<Cell>,
+}
+
+struct Lane {
+    sim: Sim,
+    obs: harl::sim::Observation,
+}
+
+/// Runs `episodes` episodes of `setting` with `seed`; `progress` hears of each episode.
+pub fn run_setting(
+    policy: &Policy,
+    harl: &Config,
+    setting: Setting,
+    episodes: u64,
+    seed: u64,
+    progress: &mut dyn FnMut(),
+) -> Cell {
+    let options = ScenarioOptions {
+        traffic: setting.traffic,
+        occlusion: setting.occlusion,
+    };
+    let model = &harl.model;
+    let mut next = 0u64;
+    let mut lanes: Vec<Lane> = Vec::new();
+    let (mut success, mut collision, mut timeout) = (0u64, 0u64, 0u64);
+    let mut stops = Vec::new();
+    let start = |i: u64| {
+        let (sim, obs) = Sim::start(options, seed, i);
+        Lane { sim, obs }
+    };
+    while next < episodes.min(LANES as u64) {
+        lanes.push(start(next));
+        next += 1;
+    }
+    while !lanes.is_empty() {
+        let images: Vec<Vec<f32>> = lanes
+            .iter()
+            .map(|l| {
+                let grey = Grey {
+                    width: harl::sim::camera::SIZE,
+                    height: harl::sim::camera::SIZE,
+                    data: l.obs.image.clone(),
+                };
+                normalised_input(&grey, model.input_size as usize, model)
+            })
+            .collect();
+        let frames: Vec<Frame<'_>> = lanes
+            .iter()
+            .zip(&images)
+            .map(|(l, image)| Frame {
+                image,
+                map: &l.obs.semantic,
+                speed_mps: l
+                    .obs
+                    .speed_samples
+                    .last()
+                    .map_or(l.obs.ego.speed, |s| s.speed_mps),
+            })
+            .collect();
+        let actions = policy.act(&frames);
+        let mut i = 0;
+        while i < lanes.len() {
+            let lane = &mut lanes[i];
+            lane.obs = lane.sim.step(actions[i]);
+            if let Some(outcome) = lane.obs.outcome {
+                match outcome {
+                    Outcome::Success => success += 1,
+                    Outcome::Collision => collision += 1,
+                    Outcome::Timeout => timeout += 1,
+                }
+                stops.extend(lane.sim.stats().stopping_distance_m);
+                progress();
+                if next < episodes {
+                    lanes[i] = start(next);
+                    next += 1;
+                } else {
+                    lanes.swap_remove(i);
+                    continue;
+                }
+            }
+            i += 1;
+        }
+    }
+    let n = episodes.max(1) as f64;
+    Cell {
+        traffic: setting.traffic.name().to_string(),
+        occlusion: setting.occlusion.name().to_string(),
+        episodes,
+        success: success as f64 / n,
+        collision: collision as f64 / n,
+        timeout: timeout as f64 / n,
+        stopping_distance_m: if stops.is_empty() {
+            None
+        } else {
+            Some(stops.iter().sum::<f64>() / stops.len() as f64)
+        },
+    }
+}
+
+/// The table of a report, one line per setting, rates in percent.
+pub fn table(report: &Report) -> String {
+    let mut s =
+        String::from("traffic  occlusion  episodes  success  collision  timeout  stopping_m\n");
+    for c in &report.cells {
+        s.push_str(&format!(
+            "{:<8} {:<10} {:>8} {:>7.0}% {:>9.0}% {:>7.0}% {:>11}\n",
+            c.traffic,
+            c.occlusion,
+            c.episodes,
+            100.0 * c.success,
+            100.0 * c.collision,
+            100.0 * c.timeout,
+            c.stopping_distance_m
+                .map_or_else(|| "-".to_string(), |d| format!("{d:.2}"))
+        ));
+    }
+    s
+}
+
+/// The default seed of the test's episodes (any seed the training logs used is refused).
+pub const DEFAULT_SEED: u64 = 1_000_003;
+
+/// Checks that `seed` is not one of the training logs'.
+pub fn check_seed(config: &PolicyConfig, seed: u64, dir: &Path) -> Result<(), String> {
+    if config.sim_seeds.contains(&seed) {
+        return Err(format!(
+            "--seed {seed}: the policy in {} trained on simulator logs of this seed; evaluation episodes must differ from the training ones",
+            dir.display()
+        ));
+    }
+    Ok(())
+}
+
+/// All six settings, in the paper's order.
+pub fn all_settings() -> Vec<Setting> {
+    let mut v = Vec::new();
+    for traffic in [Traffic::Low, Traffic::Medium, Traffic::High] {
+        for occlusion in [Occlusion::Partial, Occlusion::Full] {
+            v.push(Setting { traffic, occlusion });
+        }
+    }
+    v
+}
+
+/// The policy directory as given.
+pub fn policy_name(dir: &Path) -> String {
+    PathBuf::from(dir).display().to_string()
+}

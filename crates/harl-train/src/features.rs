@@ -1,0 +1,344 @@
+//! What the policy reads of a frame: the encoder's code of the (boosted) cube, then the
+//! ego speed, as one row of floats; and the cache entries that hold those rows for a
+//! labelled log ([`crate::cache`]).
+//!
+//! Training and evaluation build rows with the same [`Featurizer`], from the same
+//! inputs (the UNet's normalised grey frame, the class map, the speed), so the policy
+//! sees in the simulator exactly what it trained on.
+
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use harl::Config;
+
+use crate::attention;
+use crate::cache::{self, CacheError, EntryWriter, Meta, Record};
+use crate::dataset::{DatasetError, DatasetOptions, DatasetReader, Observation, Transition};
+use crate::encoder::{self, AutoEncoder, EncoderConfig};
+use crate::nets::values;
+
+/// Frames encoded per forward pass.
+pub const BATCH: usize = 16;
+
+/// A frame as the featurizer takes it.
+pub struct Frame<'a> {
+    /// Normalised grey input, `input * input`.
+    pub image: &'a [f32],
+    /// Class map, `size * size`.
+    pub map: &'a [u8],
+    /// Ego speed, m/s.
+    pub speed_mps: f64,
+}
+
+impl<'a> From<&'a Observation> for Frame<'a> {
+    fn from(o: &'a Observation) -> Self {
+        Self {
+            image: &o.image,
+            map: &o.map,
+            speed_mps: o.speed_mps,
+        }
+    }
+}
+
+/// The frozen encoder with the attention settings: frames in, feature rows out.
+pub struct Featurizer {
+    model: AutoEncoder,
+    /// The encoder's shape.
+    pub config: EncoderConfig,
+    /// sha256 of the encoder's weights file.
+    pub encoder_sha256: String,
+    /// Whether the cube is boosted by the class masks.
+    pub attention: bool,
+    harl: Config,
+    device: Device,
+}
+
+impl Featurizer {
+    /// The encoder saved in `dir` (`harl-train encoder` output).
+    pub fn load(dir: &Path, attention: bool, harl: Config) -> Result<Self, String> {
+        let (config, weights) = read_encoder_dir(dir)?;
+        let device = Device::flex();
+        let model = encoder::load(AutoEncoder::new(&config, &device), &weights)?.valid();
+        let encoder_sha256 = cache::file_sha256(&weights).map_err(|e| e.to_string())?;
+        if config.input != harl.model.input_size as usize {
+            return Err(format!(
+                "{}: expected an encoder for {0}x{0} frames (model.input_size), found one for {1}x{1}",
+                dir.display(),
+                config.input
+            ));
+        }
+        Ok(Self {
+            model,
+            config,
+            encoder_sha256,
+            attention,
+            harl,
+            device,
+        })
+    }
+
+    /// Floats per row: the code, then the speed.
+    pub fn dim(&self) -> usize {
+        self.config.code_dim() + 1
+    }
+
+    /// One row per frame, concatenated.
+    pub fn rows(&self, frames: &[Frame<'_>]) -> Vec<f32> {
+        let c = &self.config;
+        let (side, cube) = (c.input, c.cube());
+        let images: Vec<&[f32]> = frames.iter().map(|f| f.image).collect();
+        let x = encoder::frames(&images, side, &self.device);
+        let mut z = self.model.cube(x);
+        if self.attention {
+            let size = self.harl.classes.map_size as usize;
+            let mut g = Vec::with_capacity(frames.len() * cube * cube);
+            for f in frames {
+                g.extend(attention::gain(
+                    f.map,
+                    size,
+                    cube,
+                    &self.harl.classes,
+                    &self.harl.attention,
+                ));
+            }
+            let g: Tensor<4> = Tensor::from_data(
+                TensorData::new(g, [frames.len(), 1, cube, cube]),
+                &self.device,
+            );
+            z = z * g;
+        }
+        let code = values(self.model.code(z, c.grid));
+        let n = c.code_dim();
+        let mut out = Vec::with_capacity(frames.len() * self.dim());
+        for (i, f) in frames.iter().enumerate() {
+            out.extend_from_slice(&code[i * n..(i + 1) * n]);
+            out.push(f.speed_mps as f32);
+        }
+        out
+    }
+}
+
+/// The config and weights of an encoder directory, checked.
+pub fn read_encoder_dir(dir: &Path) -> Result<(EncoderConfig, PathBuf), String> {
+    let cp = dir.join("config.toml");
+    let text = std::fs::read_to_string(&cp).map_err(|e| {
+        format!(
+            "{}: cannot read: {e} (expected a directory written by `harl-train encoder`)",
+            cp.display()
+        )
+    })?;
+    let file: EncoderFile = toml::from_str(&text).map_err(|e| {
+        format!(
+            "{}: expected an encoder configuration, found {}",
+            cp.display(),
+            e.message()
+        )
+    })?;
+    if file.format != ENCODER_FORMAT {
+        return Err(format!(
+            "{}: expected encoder format {ENCODER_FORMAT}, found {} (written by another version of harl-train)",
+            cp.display(),
+            file.format
+        ));
+    }
+    file.encoder
+        .validate()
+        .map_err(|e| format!("{}: {e}", cp.display()))?;
+    Ok((file.encoder, dir.join("encoder.safetensors")))
+}
+
+/// The format of ENC_DIR; bumped when its layout changes.
+pub const ENCODER_FORMAT: u32 = 1;
+
+/// ENC_DIR/config.toml.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct EncoderFile {
+    /// [`ENCODER_FORMAT`].
+    pub format: u32,
+    /// harl-train's version that wrote it.
+    pub version: String,
+    /// The shape.
+    pub encoder: EncoderConfig,
+    /// How it was trained.
+    pub training: serde_json::Value,
+}
+
+/// Why features cannot be made.
+#[derive(Debug, thiserror::Error)]
+pub enum FeatureError {
+    /// A log cannot be read as training data.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// The cache cannot be read or written.
+    #[error(transparent)]
+    Cache(#[from] CacheError),
+    /// A log cannot be opened.
+    #[error("{0}")]
+    Open(String),
+}
+
+impl FeatureError {
+    /// The exit status: 3 for a bad log, 1 for the cache's own files.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Self::Dataset(_) | Self::Open(_) => 3,
+            Self::Cache(_) => 1,
+        }
+    }
+}
+
+fn options_key(options: &DatasetOptions) -> String {
+    let config = toml::to_string(&options.config).unwrap_or_default();
+    format!("gap_s={} config={config}", options.gap_s)
+}
+
+/// The cache entries of `logs` (built where missing), in order. `progress` hears of
+/// every frame encoded.
+pub fn entries(
+    logs: &[PathBuf],
+    featurizer: &Featurizer,
+    options: &DatasetOptions,
+    dir: &Path,
+    progress: &mut dyn FnMut(&str, u64),
+) -> Result<Vec<Meta>, FeatureError> {
+    let opts = options_key(options);
+    let mut metas = Vec::new();
+    for log in logs {
+        let name = log.display().to_string();
+        let sha = cache::file_sha256(log).map_err(|e| FeatureError::Open(e.to_string()))?;
+        let key = cache::key(
+            &sha,
+            &featurizer.encoder_sha256,
+            featurizer.attention,
+            &opts,
+        );
+        if let Some(meta) = cache::lookup(dir, &key)? {
+            metas.push(meta);
+            continue;
+        }
+        let meta = build_entry(log, &name, &key, &sha, featurizer, options, dir, progress)?;
+        metas.push(meta);
+    }
+    Ok(metas)
+}
+
+#[expect(
+    clippy::too_many_arguments,
+    reason = "one call site; the entry's parts"
+)]
+fn build_entry(
+    log: &Path,
+    name: &str,
+    key: &str,
+    sha: &str,
+    featurizer: &Featurizer,
+    options: &DatasetOptions,
+    dir: &Path,
+    progress: &mut dyn FnMut(&str, u64),
+) -> Result<Meta, FeatureError> {
+    let file = std::fs::File::open(log)
+        .map_err(|e| FeatureError::Open(format!("{name}: cannot open: {e}")))?;
+    let mut writer = EntryWriter::create(dir, key, featurizer.dim())?;
+    let mut reader = DatasetReader::new(options);
+    let mut state = Builder {
+        writer: &mut writer,
+        featurizer,
+        queue: Vec::new(),
+        last: None,
+        next_row: 0,
+        error: None,
+    };
+    reader.read_log(BufReader::new(file), name, &mut |t: Transition| {
+        if state.error.is_none()
+            && let Err(e) = state.push(t, &mut |n| progress(name, n))
+        {
+            state.error = Some(e);
+        }
+    })?;
+    if state.error.is_none()
+        && let Err(e) = state.flush(&mut |n| progress(name, n))
+    {
+        state.error = Some(e);
+    }
+    if let Some(e) = state.error {
+        return Err(e.into());
+    }
+    let report = reader.finish();
+    let meta = Meta {
+        key: key.to_string(),
+        log: name.to_string(),
+        log_sha256: sha.to_string(),
+        encoder_sha256: featurizer.encoder_sha256.clone(),
+        attention: featurizer.attention,
+        feature_dim: featurizer.dim(),
+        frames: 0,
+        transitions: 0,
+        episodes: report.episode_count(),
+        report: serde_json::to_value(&report).unwrap_or_default(),
+    };
+    Ok(writer.finish(meta)?)
+}
+
+/// Gives each distinct frame a row, encodes frames in batches, writes records.
+struct Builder<'a> {
+    writer: &'a mut EntryWriter,
+    featurizer: &'a Featurizer,
+    queue: Vec<Observation>,
+    /// (log time, row) of the newest frame: a transition's state is the previous one's
+    /// next state.
+    last: Option<(u64, u32)>,
+    next_row: u32,
+    error: Option<CacheError>,
+}
+
+impl Builder<'_> {
+    fn row_of(&mut self, obs: &Observation) -> u32 {
+        if let Some((t, row)) = self.last
+            && t == obs.log_time
+        {
+            return row;
+        }
+        let row = self.next_row;
+        self.next_row += 1;
+        self.queue.push(obs.clone());
+        self.last = Some((obs.log_time, row));
+        row
+    }
+
+    fn push(&mut self, t: Transition, progress: &mut dyn FnMut(u64)) -> Result<(), CacheError> {
+        let obs = self.row_of(&t.obs);
+        let next = if t.terminal {
+            obs
+        } else {
+            self.row_of(&t.next)
+        };
+        self.writer.push_record(&Record {
+            obs,
+            next,
+            action: t.action as f32,
+            reward: t.reward as f32,
+            episode: t.episode as u32,
+            terminal: t.terminal,
+        })?;
+        if self.queue.len() >= BATCH {
+            self.flush(progress)?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self, progress: &mut dyn FnMut(u64)) -> Result<(), CacheError> {
+        if self.queue.is_empty() {
+            return Ok(());
+        }
+        let frames: Vec<Frame<'_>> = self.queue.iter().map(Frame::from).collect();
+        let rows = self.featurizer.rows(&frames);
+        for row in rows.chunks_exact(self.featurizer.dim()) {
+            self.writer.push_row(row)?;
+        }
+        progress(self.queue.len() as u64);
+        self.queue.clear();
+        Ok(())
+    }
+}

@@ -1,0 +1,605 @@
+//! A training run (`harl-train fit`): features from the cache, the dataset's episodes
+//! split and relabelled as asked, batches drawn, the algorithm stepped, and the run's
+//! directory kept current.
+//!
+//! DIR holds `config.toml` (everything the policy needs: algorithm, hyper-parameters,
+//! encoder, attention, the features' normalisation, the reward scale), `encoder/` (a
+//! copy of the encoder, so a policy directory stands alone), `metrics.jsonl`,
+//! `checkpoint/` (every network and optimizer state, the step and the sampler's state:
+//! `--resume` continues from it and ends where an uninterrupted run would),
+//! `policy.safetensors` (the actor) and, last, `summary.json`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::tensor::Device;
+use harl::sim::rng::Rng;
+
+use crate::algo::{self, AlgoKind, Algorithm, Batch, Hyper};
+use crate::cache::FeatureSet;
+use crate::encoder::EncoderConfig;
+use crate::nets::matrix;
+
+/// The format of a policy directory; bumped when its layout changes.
+pub const POLICY_FORMAT: u32 = 1;
+
+/// What `harl-train fit` was asked.
+#[derive(Debug, Clone)]
+pub struct FitOptions {
+    /// The algorithm.
+    pub algo: AlgoKind,
+    /// Gradient steps.
+    pub steps: u64,
+    /// Transitions per step.
+    pub batch_size: usize,
+    /// Seed of the networks' initialisation, the split, UDS and the sampler.
+    pub seed: u64,
+    /// UDS: the share of whole episodes relabelled with zero reward.
+    pub uds: Option<f64>,
+    /// Share of episodes held out for the TD error.
+    pub heldout: f64,
+    /// Metrics every this many steps.
+    pub log_every: u64,
+    /// A checkpoint every this many steps.
+    pub checkpoint_every: u64,
+    /// Continue from DIR/checkpoint.
+    pub resume: bool,
+    /// The run's directory.
+    pub out: PathBuf,
+}
+
+impl FitOptions {
+    /// Checks the options before any work (exit 2).
+    pub fn validate(&self) -> Result<(), String> {
+        if self.steps == 0 {
+            return Err("--steps: expected at least 1".into());
+        }
+        if self.batch_size == 0 {
+            return Err("--batch-size: expected at least 1".into());
+        }
+        if let Some(u) = self.uds
+            && !(0.0..=1.0).contains(&u)
+        {
+            return Err(format!("--uds: expected a fraction in [0, 1], found {u}"));
+        }
+        if !(0.0..1.0).contains(&self.heldout) {
+            return Err(format!(
+                "--heldout: expected a fraction in [0, 1), found {}",
+                self.heldout
+            ));
+        }
+        if self.log_every == 0 || self.checkpoint_every == 0 {
+            return Err("--log-every and --checkpoint-every: expected at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Per-feature shift and scale: rows are fed as (x - mean) / std.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Normalisation {
+    /// Means over the training rows.
+    pub mean: Vec<f32>,
+    /// Standard deviations, floored at [`STD_FLOOR`].
+    pub std: Vec<f32>,
+}
+
+/// Features that hardly vary are not blown up.
+pub const STD_FLOOR: f32 = 1e-3;
+
+impl Normalisation {
+    /// Applies to one row in place.
+    pub fn apply(&self, row: &mut [f32]) {
+        for ((x, m), s) in row.iter_mut().zip(&self.mean).zip(&self.std) {
+            *x = (*x - m) / s;
+        }
+    }
+}
+
+/// DIR/config.toml.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct PolicyConfig {
+    /// [`POLICY_FORMAT`].
+    pub format: u32,
+    /// harl-train's version.
+    pub version: String,
+    /// The algorithm.
+    pub algo: AlgoKind,
+    /// Its hyper-parameters.
+    pub hyper: Hyper,
+    /// Transitions per step.
+    pub batch_size: usize,
+    /// The run's seed.
+    pub seed: u64,
+    /// UDS fraction, if any.
+    pub uds: Option<f64>,
+    /// Whether the encoder's cube was boosted by the masks.
+    pub attention: bool,
+    /// The encoder's shape.
+    pub encoder: EncoderConfig,
+    /// sha256 of the encoder's weights.
+    pub encoder_sha256: String,
+    /// Floats per feature row.
+    pub feature_dim: usize,
+    /// Rewards are multiplied by this before training (IQL reference: 1000 over the
+    /// spread of episode returns).
+    pub reward_scale: f64,
+    /// The logs trained on.
+    pub data: Vec<String>,
+    /// Simulator seeds of the logs trained on (from their `harl.simulate` metadata):
+    /// the collision test refuses them.
+    pub sim_seeds: Vec<u64>,
+    /// Feature normalisation.
+    pub normalisation: Normalisation,
+}
+
+/// What a finished run reports (DIR/summary.json).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Summary {
+    /// The algorithm's flag value.
+    pub algo: String,
+    /// Steps trained.
+    pub steps: u64,
+    /// Wall time of the training steps, s (feature caching excluded).
+    pub wall_s: f64,
+    /// Steps over their own wall time.
+    pub steps_per_s: f64,
+    /// Transitions per step.
+    pub batch_size: usize,
+    /// Floats per feature row.
+    pub feature_dim: usize,
+    /// Transitions in the dataset (training and held out).
+    pub transitions: u64,
+    /// Episodes in the dataset.
+    pub episodes: u64,
+    /// Episodes held out for the TD error.
+    pub heldout_episodes: u64,
+    /// Episodes relabelled with zero reward (UDS).
+    pub uds_episodes: u64,
+    /// The last metrics line's held-out TD error.
+    pub td_error_heldout: Option<f64>,
+}
+
+/// The episodes' roles in a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Split {
+    /// Per episode: held out.
+    pub heldout: Vec<bool>,
+    /// Per episode: reward set to zero (UDS).
+    pub zeroed: Vec<bool>,
+}
+
+/// Draws the held-out and UDS episodes: a seeded shuffle of whole episodes, so the
+/// same seed and data give the same split.
+pub fn split(episodes: u32, seed: u64, heldout: f64, uds: Option<f64>) -> Split {
+    let n = episodes as usize;
+    let pick = |stream: u64, fraction: f64, at_least_one: bool| {
+        let mut order: Vec<usize> = (0..n).collect();
+        let mut rng = Rng::stream(seed, stream);
+        for i in (1..n).rev() {
+            order.swap(i, rng.below(i + 1));
+        }
+        let mut k = (fraction * n as f64).round() as usize;
+        if at_least_one && fraction > 0.0 && n >= 2 {
+            k = k.clamp(1, n - 1);
+        }
+        let mut chosen = vec![false; n];
+        for &i in &order[..k.min(n)] {
+            chosen[i] = true;
+        }
+        chosen
+    };
+    Split {
+        heldout: pick(1, heldout, true),
+        zeroed: uds.map_or_else(|| vec![false; n], |u| pick(2, u, false)),
+    }
+}
+
+/// The IQL reference's reward scale: 1000 over the spread of episode returns.
+pub fn reward_scale(returns: &[f64]) -> f64 {
+    let lo = returns.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if returns.is_empty() || hi - lo < 1e-9 {
+        1.0
+    } else {
+        1000.0 / (hi - lo)
+    }
+}
+
+/// Why a run cannot go on.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    /// Bad options or a policy directory that does not match them (exit 2).
+    #[error("{0}")]
+    Usage(String),
+    /// Bad input data (exit 3).
+    #[error("{0}")]
+    Input(String),
+    /// The run's own files (exit 1).
+    #[error("{0}")]
+    Io(String),
+}
+
+impl FitError {
+    /// The exit status.
+    pub fn exit_code(&self) -> i32 {
+        match self {
+            Self::Usage(_) => 2,
+            Self::Input(_) => 3,
+            Self::Io(_) => 1,
+        }
+    }
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> FitError + '_ {
+    move |e| FitError::Io(format!("{}: {e}", path.display()))
+}
+
+/// Writes `bytes` to `path` through a temporary file beside it.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FitError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// The sampler's and the run's position, saved with a checkpoint.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+struct State {
+    step: u64,
+    rng: u64,
+    metrics_lines: u64,
+    wall_s: f64,
+}
+
+/// Mean of rows over the training transitions' states (a pass over the rows).
+fn normalisation(set: &FeatureSet, train: &[usize]) -> Result<Normalisation, FitError> {
+    let d = set.feature_dim;
+    let (mut sum, mut sq) = (vec![0f64; d], vec![0f64; d]);
+    let mut row = vec![0f32; d];
+    for &i in train {
+        set.read_row(set.transitions[i].obs, &mut row)
+            .map_err(|e| FitError::Io(e.to_string()))?;
+        for (j, &x) in row.iter().enumerate() {
+            sum[j] += f64::from(x);
+            sq[j] += f64::from(x) * f64::from(x);
+        }
+    }
+    let n = train.len().max(1) as f64;
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+    let std = sq
+        .iter()
+        .zip(&sum)
+        .map(|(q, s)| {
+            let var = (q / n - (s / n) * (s / n)).max(0.0);
+            (var.sqrt() as f32).max(STD_FLOOR)
+        })
+        .collect();
+    Ok(Normalisation { mean, std })
+}
+
+/// Gathers a batch of transitions `idx` (normalised, rewards scaled and UDS-zeroed).
+pub struct Sampler<'a> {
+    /// The features.
+    pub set: &'a FeatureSet,
+    /// Their normalisation.
+    pub norm: &'a Normalisation,
+    /// Per episode: reward zeroed.
+    pub zeroed: &'a [bool],
+    /// Reward multiplier.
+    pub reward_scale: f64,
+}
+
+impl Sampler<'_> {
+    /// The batch of transitions `idx`.
+    pub fn batch(&self, idx: &[usize], device: &Device) -> Result<Batch, FitError> {
+        let d = self.set.feature_dim;
+        let n = idx.len();
+        let (mut obs, mut next) = (vec![0f32; n * d], vec![0f32; n * d]);
+        let (mut action, mut reward, mut mask) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+        for (k, &i) in idx.iter().enumerate() {
+            let t = &self.set.transitions[i];
+            let (o, x) = (&mut obs[k * d..(k + 1) * d], &mut next[k * d..(k + 1) * d]);
+            self.set
+                .read_row(t.obs, o)
+                .and_then(|()| self.set.read_row(t.next, x))
+                .map_err(|e| FitError::Io(e.to_string()))?;
+            self.norm.apply(o);
+            self.norm.apply(x);
+            action[k] = t.action;
+            reward[k] = if self.zeroed[t.episode as usize] {
+                0.0
+            } else {
+                (f64::from(t.reward) * self.reward_scale) as f32
+            };
+            mask[k] = if t.terminal { 0.0 } else { 1.0 };
+        }
+        Ok(Batch {
+            obs: matrix(obs, d, device),
+            action: matrix(action, 1, device),
+            reward: matrix(reward, 1, device),
+            next: matrix(next, d, device),
+            mask: matrix(mask, 1, device),
+        })
+    }
+}
+
+/// Everything a run needs, prepared.
+pub struct Prepared {
+    /// The features.
+    pub set: FeatureSet,
+    /// The encoder's shape and hash.
+    pub encoder: (EncoderConfig, String),
+    /// The encoder's directory (copied into the policy's).
+    pub encoder_dir: PathBuf,
+    /// Whether attention was on.
+    pub attention: bool,
+    /// The logs.
+    pub data: Vec<String>,
+    /// Their simulator seeds.
+    pub sim_seeds: Vec<u64>,
+}
+
+/// Runs (or resumes) training into `options.out`. `progress(step)` hears of each step.
+pub fn fit(
+    options: &FitOptions,
+    prepared: &Prepared,
+    progress: &mut dyn FnMut(u64),
+) -> Result<Summary, FitError> {
+    options.validate().map_err(FitError::Usage)?;
+    let set = &prepared.set;
+    if set.transitions.is_empty() {
+        return Err(FitError::Input(format!(
+            "{}: expected labelled transitions, found none",
+            prepared.data.join(", ")
+        )));
+    }
+    let out = &options.out;
+    let split = split(set.episodes, options.seed, options.heldout, options.uds);
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for (i, t) in set.transitions.iter().enumerate() {
+        if split.heldout[t.episode as usize] {
+            held.push(i);
+        } else {
+            train.push(i);
+        }
+    }
+    let mut returns = vec![0f64; set.episodes as usize];
+    for &i in &train {
+        let t = &set.transitions[i];
+        if !split.zeroed[t.episode as usize] {
+            returns[t.episode as usize] += f64::from(t.reward);
+        }
+    }
+    let returns: Vec<f64> = returns
+        .iter()
+        .enumerate()
+        .filter(|(e, _)| !split.heldout[*e])
+        .map(|(_, r)| *r)
+        .collect();
+    let reward_scale = match options.algo {
+        AlgoKind::Iql => reward_scale(&returns),
+        AlgoKind::Bc => 1.0,
+    };
+    let hyper = Hyper {
+        steps: options.steps,
+        ..Hyper::default()
+    };
+    let norm = normalisation(set, &train)?;
+    let config = PolicyConfig {
+        format: POLICY_FORMAT,
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        algo: options.algo,
+        hyper: hyper.clone(),
+        batch_size: options.batch_size,
+        seed: options.seed,
+        uds: options.uds,
+        attention: prepared.attention,
+        encoder: prepared.encoder.0.clone(),
+        encoder_sha256: prepared.encoder.1.clone(),
+        feature_dim: set.feature_dim,
+        reward_scale,
+        data: prepared.data.clone(),
+        sim_seeds: prepared.sim_seeds.clone(),
+        normalisation: norm.clone(),
+    };
+    let config_text = toml::to_string(&config).map_err(|e| FitError::Io(e.to_string()))?;
+    let ckpt = out.join("checkpoint");
+    let metrics_path = out.join("metrics.jsonl");
+
+    let device = Device::flex();
+    device.seed(options.seed);
+    let mut algo = algo::build(options.algo, set.feature_dim, &hyper, &device);
+    let mut state = State {
+        step: 0,
+        rng: Rng::stream(options.seed, 3).state(),
+        metrics_lines: 0,
+        wall_s: 0.0,
+    };
+    if options.resume {
+        let old = std::fs::read_to_string(out.join("config.toml")).map_err(|e| {
+            FitError::Usage(format!(
+                "{}: cannot resume: {e}",
+                out.join("config.toml").display()
+            ))
+        })?;
+        if old != config_text {
+            return Err(FitError::Usage(format!(
+                "{}: cannot resume: the run there has another configuration (algorithm, data, encoder or seed differ)",
+                out.join("config.toml").display()
+            )));
+        }
+        let sp = ckpt.join("state.json");
+        let text = std::fs::read(&sp)
+            .map_err(|e| FitError::Usage(format!("{}: cannot resume: {e}", sp.display())))?;
+        state = serde_json::from_slice(&text)
+            .map_err(|e| FitError::Usage(format!("{}: {e}", sp.display())))?;
+        algo.load(&ckpt).map_err(FitError::Usage)?;
+        truncate_lines(&metrics_path, state.metrics_lines)?;
+    } else {
+        if out.join("config.toml").exists() {
+            return Err(FitError::Usage(format!(
+                "{}: a run is there already: give --resume to continue it, or another --out",
+                out.display()
+            )));
+        }
+        std::fs::create_dir_all(out).map_err(io_err(out))?;
+        write_atomic(&out.join("config.toml"), config_text.as_bytes())?;
+        copy_encoder(&prepared.encoder_dir, &out.join("encoder"))?;
+        std::fs::write(&metrics_path, b"").map_err(io_err(&metrics_path))?;
+    }
+    let sampler = Sampler {
+        set,
+        norm: &norm,
+        zeroed: &split.zeroed,
+        reward_scale,
+    };
+    let heldout_batch = if held.is_empty() {
+        None
+    } else {
+        let step = (held.len() / 1024).max(1);
+        let idx: Vec<usize> = held.iter().step_by(step).take(1024).copied().collect();
+        Some(sampler.batch(&idx, &device)?)
+    };
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io_err(&metrics_path))?;
+    let mut rng = Rng::new(state.rng);
+    let mut sums: Vec<(&'static str, f64)> = Vec::new();
+    let mut since = 0u64;
+    let mut last_td = None;
+    let mut clock = Instant::now();
+    let mut idx = vec![0usize; options.batch_size];
+    while state.step < options.steps {
+        for i in &mut idx {
+            *i = train[rng.below(train.len())];
+        }
+        let batch = sampler.batch(&idx, &device)?;
+        let losses = algo.update(&batch, state.step);
+        if sums.is_empty() {
+            sums = losses.iter().map(|(k, _)| (*k, 0.0)).collect();
+        }
+        for (s, (_, v)) in sums.iter_mut().zip(&losses) {
+            s.1 += v;
+        }
+        since += 1;
+        state.step += 1;
+        progress(state.step);
+        let done = state.step == options.steps;
+        if state.step.is_multiple_of(options.log_every) || done {
+            let mut line = serde_json::Map::new();
+            line.insert("step".into(), state.step.into());
+            for (k, s) in &sums {
+                line.insert((*k).into(), (s / since as f64).into());
+            }
+            let td = heldout_batch.as_ref().and_then(|b| algo.td_error(b));
+            last_td = td;
+            line.insert(
+                "td_error_heldout".into(),
+                td.map_or(serde_json::Value::Null, Into::into),
+            );
+            writeln!(metrics, "{}", serde_json::Value::Object(line))
+                .map_err(io_err(&metrics_path))?;
+            state.metrics_lines += 1;
+            sums.clear();
+            since = 0;
+        }
+        if state.step.is_multiple_of(options.checkpoint_every) || done {
+            state.wall_s += clock.elapsed().as_secs_f64();
+            clock = Instant::now();
+            state.rng = rng.state();
+            metrics.flush().map_err(io_err(&metrics_path))?;
+            save_checkpoint(&*algo, &state, &ckpt)?;
+        }
+    }
+    save_policy(algo.actor(), &out.join("policy.safetensors"))?;
+    let held_eps = split.heldout.iter().filter(|&&h| h).count() as u64;
+    let summary = Summary {
+        algo: options.algo.name().to_string(),
+        steps: options.steps,
+        wall_s: state.wall_s,
+        steps_per_s: options.steps as f64 / state.wall_s.max(1e-9),
+        batch_size: options.batch_size,
+        feature_dim: set.feature_dim,
+        transitions: set.transitions.len() as u64,
+        episodes: u64::from(set.episodes),
+        heldout_episodes: held_eps,
+        uds_episodes: split.zeroed.iter().filter(|&&z| z).count() as u64,
+        td_error_heldout: last_td,
+    };
+    let json = serde_json::to_vec_pretty(&summary).map_err(|e| FitError::Io(e.to_string()))?;
+    write_atomic(&out.join("summary.json"), &json)?;
+    Ok(summary)
+}
+
+fn truncate_lines(path: &Path, lines: u64) -> Result<(), FitError> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    let kept: String = text.split_inclusive('\n').take(lines as usize).collect();
+    std::fs::write(path, kept).map_err(io_err(path))
+}
+
+fn save_checkpoint(algo: &dyn Algorithm, state: &State, dir: &Path) -> Result<(), FitError> {
+    let tmp = dir.with_extension("tmp");
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    algo.save(&tmp).map_err(FitError::Io)?;
+    let json = serde_json::to_vec_pretty(state).map_err(|e| FitError::Io(e.to_string()))?;
+    std::fs::write(tmp.join("state.json"), json).map_err(io_err(&tmp))?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(io_err(dir))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(io_err(dir))
+}
+
+fn copy_encoder(from: &Path, to: &Path) -> Result<(), FitError> {
+    std::fs::create_dir_all(to).map_err(io_err(to))?;
+    for name in ["config.toml", "encoder.safetensors"] {
+        std::fs::copy(from.join(name), to.join(name)).map_err(io_err(&from.join(name)))?;
+    }
+    Ok(())
+}
+
+fn save_policy(actor: &crate::nets::Actor, path: &Path) -> Result<(), FitError> {
+    use burn::module::Module;
+    use burn::store::{ModuleSnapshot, SafetensorsStore};
+    let tmp = path.with_extension("tmp");
+    let mut store = SafetensorsStore::from_file(&tmp);
+    actor
+        .valid()
+        .save_into(&mut store)
+        .map_err(|e| FitError::Io(format!("{}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_seeded_and_keeps_both_sides() {
+        let a = split(10, 7, 0.1, Some(0.5));
+        assert_eq!(a, split(10, 7, 0.1, Some(0.5)));
+        assert_ne!(a.zeroed, split(10, 8, 0.1, Some(0.5)).zeroed);
+        assert_eq!(a.heldout.iter().filter(|&&h| h).count(), 1);
+        assert_eq!(a.zeroed.iter().filter(|&&z| z).count(), 5);
+        // Two episodes: one held out, one trained on.
+        assert_eq!(
+            split(2, 1, 0.1, None)
+                .heldout
+                .iter()
+                .filter(|&&h| h)
+                .count(),
+            1
+        );
+        assert!(split(1, 1, 0.1, None).heldout.iter().all(|&h| !h));
+    }
+
+    #[test]
+    fn reward_scale_is_the_reference_one() {
+        assert_eq!(reward_scale(&[10.0, -40.0, 60.0]), 10.0);
+        assert_eq!(reward_scale(&[5.0]), 1.0);
+    }
+}

@@ -1,0 +1,291 @@
+//! `harl-train encoder`: the autoencoder trained on the logs' frames (reconstruction
+//! loss), written as ENC_DIR/encoder.safetensors, config.toml and metrics.jsonl.
+//!
+//! Frames stream from the logs on a reader thread (through a bounded channel) into a
+//! shuffle buffer of at most [`PretrainOptions::buffer`] frames; each step replaces
+//! half a batch of the buffer with fresh frames and trains on a batch drawn from it,
+//! so memory stays bounded whatever the data's size. A dataset smaller than the buffer
+//! is held whole after the first pass and read once.
+
+use std::io::{BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::Device;
+use harl::sim::rng::Rng;
+
+use crate::dataset::{DatasetOptions, DatasetReader};
+use crate::encoder::{self, AutoEncoder, EncoderConfig};
+use crate::features::{ENCODER_FORMAT, EncoderFile};
+use crate::fit::{FitError, write_atomic};
+use crate::nets::scalar;
+
+/// What `harl-train encoder` was asked.
+#[derive(Debug, Clone)]
+pub struct PretrainOptions {
+    /// The network's shape.
+    pub config: EncoderConfig,
+    /// Gradient steps.
+    pub steps: u64,
+    /// Frames per step.
+    pub batch_size: usize,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+    /// Seed of the initialisation and the sampling.
+    pub seed: u64,
+    /// Frames the shuffle buffer holds.
+    pub buffer: usize,
+    /// A metrics line every this many steps.
+    pub log_every: u64,
+    /// ENC_DIR.
+    pub out: PathBuf,
+}
+
+impl Default for PretrainOptions {
+    fn default() -> Self {
+        Self {
+            config: EncoderConfig::default(),
+            steps: 1500,
+            batch_size: 8,
+            learning_rate: 1e-3,
+            seed: 0,
+            buffer: 1024,
+            log_every: 50,
+            out: PathBuf::from("encoder"),
+        }
+    }
+}
+
+/// What a finished pretraining reports.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PretrainSummary {
+    /// Steps trained.
+    pub steps: u64,
+    /// Frames read from the logs.
+    pub frames_read: u64,
+    /// Mean reconstruction loss of the first and the last logged stretch.
+    pub first_loss: f64,
+    /// See `first_loss`.
+    pub last_loss: f64,
+    /// Wall time, s.
+    pub wall_s: f64,
+}
+
+enum Msg {
+    Frame(Arc<[f32]>),
+    PassEnd(u64),
+    Failed(FitError),
+}
+
+/// Reads the logs again and again into `tx` until the receiver hangs up.
+fn reader(logs: Vec<PathBuf>, options: DatasetOptions) -> (Receiver<Msg>, Arc<AtomicBool>) {
+    let (tx, rx) = sync_channel::<Msg>(64);
+    let stop = Arc::new(AtomicBool::new(false));
+    let stopped = stop.clone();
+    let spawned = std::thread::Builder::new()
+        .name("frames".into())
+        .spawn(move || {
+            loop {
+                let mut reader = DatasetReader::new(&options);
+                let mut sent = 0u64;
+                for log in &logs {
+                    let name = log.display().to_string();
+                    let file = match std::fs::File::open(log) {
+                        Ok(f) => f,
+                        Err(e) => {
+                            let _ = tx.send(Msg::Failed(FitError::Input(format!(
+                                "{name}: cannot open: {e}"
+                            ))));
+                            return;
+                        }
+                    };
+                    let result = reader.read_log(BufReader::new(file), &name, &mut |t| {
+                        if !stopped.load(Ordering::Relaxed) {
+                            if tx.send(Msg::Frame(t.obs.image.clone())).is_err() {
+                                stopped.store(true, Ordering::Relaxed);
+                            }
+                            sent += 1;
+                        }
+                    });
+                    if let Err(e) = result {
+                        let _ = tx.send(Msg::Failed(FitError::Input(e.to_string())));
+                        return;
+                    }
+                    if stopped.load(Ordering::Relaxed) {
+                        return;
+                    }
+                }
+                if tx.send(Msg::PassEnd(sent)).is_err() || sent == 0 {
+                    return;
+                }
+            }
+        });
+    if spawned.is_err() {
+        stop.store(true, Ordering::Relaxed);
+    }
+    (rx, stop)
+}
+
+/// Trains the autoencoder on the logs' frames and writes ENC_DIR.
+pub fn pretrain(
+    logs: &[PathBuf],
+    dataset: &DatasetOptions,
+    options: &PretrainOptions,
+    progress: &mut dyn FnMut(u64),
+) -> Result<PretrainSummary, FitError> {
+    let c = &options.config;
+    c.validate().map_err(FitError::Usage)?;
+    if options.steps == 0 || options.batch_size == 0 || options.buffer < options.batch_size {
+        return Err(FitError::Usage(
+            "--steps, --batch-size: expected at least 1, and a buffer of at least a batch".into(),
+        ));
+    }
+    if c.input != dataset.config.model.input_size as usize {
+        return Err(FitError::Usage(format!(
+            "encoder input {} differs from model.input_size {}",
+            c.input, dataset.config.model.input_size
+        )));
+    }
+    let out = &options.out;
+    if out.join("config.toml").exists() {
+        return Err(FitError::Usage(format!(
+            "{}: an encoder is there already: choose another --out",
+            out.display()
+        )));
+    }
+    let started = Instant::now();
+    let (rx, stop) = reader(logs.to_vec(), dataset.clone());
+    let recv = |rx: &Receiver<Msg>| -> Result<Msg, FitError> {
+        match rx.recv() {
+            Ok(Msg::Failed(e)) => Err(e),
+            Ok(m) => Ok(m),
+            Err(_) => Err(FitError::Io("the frame reader stopped".into())),
+        }
+    };
+    let mut buffer: Vec<Arc<[f32]>> = Vec::with_capacity(options.buffer);
+    let mut frames_read = 0u64;
+    let mut whole = false;
+    while buffer.len() < options.buffer {
+        match recv(&rx)? {
+            Msg::Frame(f) => {
+                buffer.push(f);
+                frames_read += 1;
+            }
+            Msg::PassEnd(0) => {
+                return Err(FitError::Input(format!(
+                    "{}: expected labelled camera frames, found none",
+                    logs.iter()
+                        .map(|p| p.display().to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )));
+            }
+            Msg::PassEnd(_) => {
+                whole = true;
+                break;
+            }
+            Msg::Failed(_) => unreachable!("recv maps failures to errors"),
+        }
+    }
+    let mut source = if whole {
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        None
+    } else {
+        Some(rx)
+    };
+
+    let device = Device::flex();
+    device.seed(options.seed);
+    let ad = device.clone().autodiff();
+    let mut model = AutoEncoder::new(c, &ad);
+    let mut opt = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut rng = Rng::stream(options.seed, 4);
+    std::fs::create_dir_all(out).map_err(|e| FitError::Io(format!("{}: {e}", out.display())))?;
+    let metrics_path = out.join("metrics.jsonl");
+    let mut metrics = std::fs::File::create(&metrics_path)
+        .map_err(|e| FitError::Io(format!("{}: {e}", metrics_path.display())))?;
+    let (mut sum, mut since) = (0.0, 0u64);
+    let (mut first_loss, mut last_loss) = (None, 0.0);
+    let fresh = (options.batch_size / 2).max(1);
+    for step in 1..=options.steps {
+        if let Some(rx) = &source {
+            for _ in 0..fresh {
+                match recv(rx)? {
+                    Msg::Frame(f) => {
+                        let slot = rng.below(buffer.len());
+                        buffer[slot] = f;
+                        frames_read += 1;
+                    }
+                    Msg::PassEnd(_) => {}
+                    Msg::Failed(_) => unreachable!("recv maps failures to errors"),
+                }
+            }
+        }
+        let picks: Vec<&[f32]> = (0..options.batch_size)
+            .map(|_| &buffer[rng.below(buffer.len())][..])
+            .collect();
+        let x = encoder::frames(&picks, c.input, &ad);
+        let loss = model.loss(x, c.grid);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = opt.step(options.learning_rate, model, grads);
+        sum += scalar(loss.detach().without_autodiff());
+        since += 1;
+        progress(step);
+        if step.is_multiple_of(options.log_every) || step == options.steps {
+            let mean = sum / since as f64;
+            first_loss.get_or_insert(mean);
+            last_loss = mean;
+            let line = serde_json::json!({
+                "step": step,
+                "reconstruction_loss": mean,
+                "frames_read": frames_read,
+                "wall_s": started.elapsed().as_secs_f64(),
+            });
+            writeln!(metrics, "{line}")
+                .map_err(|e| FitError::Io(format!("{}: {e}", metrics_path.display())))?;
+            (sum, since) = (0.0, 0);
+        }
+    }
+    stop.store(true, Ordering::Relaxed);
+    source.take();
+    let summary = PretrainSummary {
+        steps: options.steps,
+        frames_read,
+        first_loss: first_loss.unwrap_or(last_loss),
+        last_loss,
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    let weights = out.join("encoder.safetensors");
+    let tmp = out.join("encoder.safetensors.tmp");
+    encoder::save(&model.valid(), &tmp).map_err(FitError::Io)?;
+    std::fs::rename(&tmp, &weights)
+        .map_err(|e| FitError::Io(format!("{}: {e}", weights.display())))?;
+    let file = EncoderFile {
+        format: ENCODER_FORMAT,
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        encoder: c.clone(),
+        training: serde_json::json!({
+            "data": logs.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+            "steps": options.steps,
+            "batch_size": options.batch_size,
+            "learning_rate": options.learning_rate,
+            "seed": options.seed,
+            "frames_read": frames_read,
+            "last_loss": last_loss,
+        }),
+    };
+    let text = toml::to_string(&file).map_err(|e| FitError::Io(e.to_string()))?;
+    write_atomic(&out.join("config.toml"), text.as_bytes())?;
+    Ok(summary)
+}
+
+/// True when `dir` holds a finished encoder.
+pub fn exists(dir: &Path) -> bool {
+    dir.join("config.toml").exists() && dir.join("encoder.safetensors").exists()
+}
