@@ -189,7 +189,9 @@ impl EntryWriter {
     /// Starts the entry `key` under `dir`.
     pub fn create(dir: &Path, key: &str, feature_dim: usize) -> Result<Self, CacheError> {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
-        let tmp = dir.join(format!(".{key}.{}.tmp", std::process::id()));
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let tmp = dir.join(format!(".{key}.{}.{n}.tmp", std::process::id()));
         if tmp.exists() {
             std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
         }
@@ -240,6 +242,8 @@ impl EntryWriter {
     }
 
     /// Flushes, writes `meta.json` (its counts filled in) and renames the entry into place.
+    /// When another run finished the same entry first, that one stays (it holds the same
+    /// rows) and is returned.
     pub fn finish(mut self, mut meta: Meta) -> Result<Meta, CacheError> {
         let (fp, tp) = (
             self.tmp.join("frames.f32"),
@@ -253,11 +257,13 @@ impl EntryWriter {
         let mp = self.tmp.join("meta.json");
         let json = serde_json::to_vec_pretty(&meta).expect("metadata serialises");
         std::fs::write(&mp, json).map_err(io(&mp))?;
-        if self.dir.exists() {
-            std::fs::remove_dir_all(&self.dir).map_err(io(&self.dir))?;
+        match std::fs::rename(&self.tmp, &self.dir) {
+            Ok(()) => Ok(meta),
+            Err(e) => match lookup(self.dir.parent().unwrap_or(&self.dir), &meta.key)? {
+                Some(theirs) => Ok(theirs),
+                None => Err(io(&self.dir)(e)),
+            },
         }
-        std::fs::rename(&self.tmp, &self.dir).map_err(io(&self.dir))?;
-        Ok(meta)
     }
 }
 

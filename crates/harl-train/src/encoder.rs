@@ -23,8 +23,8 @@ use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::tensor::activation::relu;
-use burn::tensor::module::{avg_pool2d, interpolate, max_pool2d};
-use burn::tensor::ops::{AvgPoolOptions, InterpolateMode, InterpolateOptions, MaxPoolOptions};
+use burn::tensor::module::{interpolate, max_pool2d};
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions, MaxPoolOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 
 /// The encoder's shape (ENC_DIR/config.toml, `[encoder]`).
@@ -174,7 +174,7 @@ impl AutoEncoder {
     pub fn code(&self, cube: Tensor<4>, grid: usize) -> Tensor<4> {
         let [_, _, side, _] = cube.dims();
         let k = side / grid;
-        avg_pool2d(self.reduce.forward(cube), AvgPoolOptions::new([k, k]))
+        max_pool2d(self.reduce.forward(cube), MaxPoolOptions::new([k, k]))
     }
 
     /// The frame rebuilt from the code: [B, C, G, G] -> [B, 1, S, S].

@@ -10,6 +10,7 @@
 //! `policy.safetensors` (the actor) and, last, `summary.json`.
 
 use std::io::Write;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -219,6 +220,9 @@ pub enum FitError {
     /// The run's own files (exit 1).
     #[error("{0}")]
     Io(String),
+    /// Stopped by the caller after this step; the checkpoint holds it (exit 130).
+    #[error("interrupted after step {0}; the checkpoint holds it: --resume continues")]
+    Interrupted(u64),
 }
 
 impl FitError {
@@ -228,6 +232,7 @@ impl FitError {
             Self::Usage(_) => 2,
             Self::Input(_) => 3,
             Self::Io(_) => 1,
+            Self::Interrupted(_) => 130,
         }
     }
 }
@@ -250,6 +255,10 @@ struct State {
     rng: u64,
     metrics_lines: u64,
     wall_s: f64,
+    /// Loss sums (f64 bits: JSON numbers need not read back to the same float) and
+    /// steps since the last metrics line.
+    sums: Vec<(String, u64)>,
+    since: u64,
 }
 
 /// Mean of rows over the training transitions' states (a pass over the rows).
@@ -340,11 +349,13 @@ pub struct Prepared {
     pub sim_seeds: Vec<u64>,
 }
 
-/// Runs (or resumes) training into `options.out`. `progress(step)` hears of each step.
+/// Runs (or resumes) training into `options.out`. `progress(step)` hears of each step;
+/// when it breaks, the run saves a checkpoint of that step and ends with
+/// [`FitError::Interrupted`].
 pub fn fit(
     options: &FitOptions,
     prepared: &Prepared,
-    progress: &mut dyn FnMut(u64),
+    progress: &mut dyn FnMut(u64) -> ControlFlow<()>,
 ) -> Result<Summary, FitError> {
     options.validate().map_err(FitError::Usage)?;
     let set = &prepared.set;
@@ -415,6 +426,8 @@ pub fn fit(
         rng: Rng::stream(options.seed, 3).state(),
         metrics_lines: 0,
         wall_s: 0.0,
+        sums: Vec::new(),
+        since: 0,
     };
     if options.resume {
         let old = std::fs::read_to_string(out.join("config.toml")).map_err(|e| {
@@ -466,8 +479,11 @@ pub fn fit(
         .open(&metrics_path)
         .map_err(io_err(&metrics_path))?;
     let mut rng = Rng::new(state.rng);
-    let mut sums: Vec<(&'static str, f64)> = Vec::new();
-    let mut since = 0u64;
+    let mut sums: Vec<(String, f64)> = std::mem::take(&mut state.sums)
+        .into_iter()
+        .map(|(k, bits)| (k, f64::from_bits(bits)))
+        .collect();
+    let mut since = state.since;
     let mut last_td = None;
     let mut clock = Instant::now();
     let mut idx = vec![0usize; options.batch_size];
@@ -478,20 +494,23 @@ pub fn fit(
         let batch = sampler.batch(&idx, &device)?;
         let losses = algo.update(&batch, state.step);
         if sums.is_empty() {
-            sums = losses.iter().map(|(k, _)| (*k, 0.0)).collect();
+            sums = losses
+                .iter()
+                .map(|(k, _)| ((*k).to_string(), 0.0))
+                .collect();
         }
         for (s, (_, v)) in sums.iter_mut().zip(&losses) {
             s.1 += v;
         }
         since += 1;
         state.step += 1;
-        progress(state.step);
+        let stop = progress(state.step).is_break();
         let done = state.step == options.steps;
         if state.step.is_multiple_of(options.log_every) || done {
             let mut line = serde_json::Map::new();
             line.insert("step".into(), state.step.into());
             for (k, s) in &sums {
-                line.insert((*k).into(), (s / since as f64).into());
+                line.insert(k.clone(), (s / since as f64).into());
             }
             let td = heldout_batch.as_ref().and_then(|b| algo.td_error(b));
             last_td = td;
@@ -505,12 +524,17 @@ pub fn fit(
             sums.clear();
             since = 0;
         }
-        if state.step.is_multiple_of(options.checkpoint_every) || done {
+        if state.step.is_multiple_of(options.checkpoint_every) || done || stop {
             state.wall_s += clock.elapsed().as_secs_f64();
             clock = Instant::now();
             state.rng = rng.state();
+            state.sums = sums.iter().map(|(k, v)| (k.clone(), v.to_bits())).collect();
+            state.since = since;
             metrics.flush().map_err(io_err(&metrics_path))?;
             save_checkpoint(&*algo, &state, &ckpt)?;
+        }
+        if stop && !done {
+            return Err(FitError::Interrupted(state.step));
         }
     }
     save_policy(algo.actor(), &out.join("policy.safetensors"))?;

@@ -239,8 +239,11 @@ fn fit_cmd(
     let prepared = prepare(data, encoder, attention, cache, &dataset)?;
     let bar = bar(options.steps, "steps");
     bar.set_message(options.algo.name());
-    let summary = fit::fit(options, &prepared, &mut |s| bar.set_position(s))
-        .map_err(|e| (e.to_string(), e.exit_code()))?;
+    let summary = fit::fit(options, &prepared, &mut |s| {
+        bar.set_position(s);
+        std::ops::ControlFlow::Continue(())
+    })
+    .map_err(|e| (e.to_string(), e.exit_code()))?;
     bar.finish_and_clear();
     println!(
         "harl-train: {} in {}: {} steps on {} transitions of {} episodes, {:.0} steps/s{}",

@@ -1,0 +1,439 @@
+//! The trainer on real logs: episodes from harl's simulator labelled by harl, an encoder
+//! pretrained on them, IQL and BC fitted, the policy put in the simulator, and the
+//! binary's answers to bad input.
+
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::{Arc, OnceLock};
+
+use harl::pipeline::{LabelOptions, Quiet};
+use harl::segment::preprocess::{Grey, normalised_input};
+use harl::sim::policy;
+use harl::sim::{Occlusion, PolicyKind, RunOptions, ScenarioOptions, Sim, Traffic};
+use harl_train::algo::AlgoKind;
+use harl_train::dataset::DatasetOptions;
+use harl_train::encoder::EncoderConfig;
+use harl_train::eval::Policy;
+use harl_train::features::{self, Featurizer, Frame};
+use harl_train::fit::{self, FitError, FitOptions, Prepared};
+use harl_train::pretrain::{self, PretrainOptions};
+
+const SEED: u64 = 21;
+
+struct Fixture {
+    dir: PathBuf,
+    sim: PathBuf,
+    log: PathBuf,
+    encoder: PathBuf,
+}
+
+/// Simulated (rule-driven, medium traffic, full occlusion), labelled, an encoder
+/// pretrained on it: made once per test binary.
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("harl-train-fit-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("scratch");
+        let sim = dir.join("sim.mcap");
+        let options = RunOptions {
+            episodes: 8,
+            seed: SEED,
+            scenario: ScenarioOptions {
+                traffic: Traffic::Medium,
+                occlusion: Occlusion::Partial,
+            },
+            policy: PolicyKind::Rule,
+        };
+        harl::sim::simulate_file(&sim, &options).expect("simulate");
+        let log = dir.join("labelled.mcap");
+        let config = harl::Config::default();
+        let label = LabelOptions {
+            write_options: harl::mcap_io::write_options(&config.output, 1),
+            config,
+            sidecar: false,
+            recover: false,
+            input_name: String::new(),
+            summary: None,
+            source: harl::segment::Source::GroundTruth,
+            write_semantic: false,
+            metadata: Default::default(),
+            allow_empty: false,
+        };
+        let input = harl::files::open_input(sim.to_str().expect("utf-8")).expect("open");
+        harl::files::label_paths(input, log.to_str().expect("utf-8"), label, Arc::new(Quiet))
+            .expect("label");
+        let encoder = dir.join("encoder");
+        let options = PretrainOptions {
+            config: EncoderConfig {
+                width: 16,
+                ..EncoderConfig::default()
+            },
+            steps: 60,
+            batch_size: 8,
+            buffer: 256,
+            log_every: 10,
+            out: encoder.clone(),
+            ..PretrainOptions::default()
+        };
+        let summary = pretrain::pretrain(
+            std::slice::from_ref(&log),
+            &DatasetOptions::default(),
+            &options,
+            &mut |_| {},
+        )
+        .expect("pretrain");
+        assert!(
+            summary.last_loss < summary.first_loss,
+            "pretraining lowers the reconstruction loss: {summary:?}"
+        );
+        Fixture {
+            dir,
+            sim,
+            log,
+            encoder,
+        }
+    })
+}
+
+fn prepared(f: &Fixture, attention: bool) -> Prepared {
+    let dataset = DatasetOptions::default();
+    let featurizer =
+        Featurizer::load(&f.encoder, attention, dataset.config.clone()).expect("encoder");
+    let cache = f.dir.join("cache");
+    let metas = features::entries(
+        std::slice::from_ref(&f.log),
+        &featurizer,
+        &dataset,
+        &cache,
+        &mut |_, _| {},
+    )
+    .expect("features");
+    Prepared {
+        set: harl_train::cache::FeatureSet::open(&cache, metas).expect("open"),
+        encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
+        encoder_dir: f.encoder.clone(),
+        attention,
+        data: vec![f.log.display().to_string()],
+        sim_seeds: vec![SEED],
+    }
+}
+
+fn options(algo: AlgoKind, steps: u64, out: PathBuf) -> FitOptions {
+    FitOptions {
+        algo,
+        steps,
+        batch_size: 64,
+        seed: 3,
+        uds: None,
+        heldout: 0.2,
+        log_every: 25,
+        checkpoint_every: 1000,
+        resume: false,
+        out,
+    }
+}
+
+fn metrics(dir: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json line"))
+        .collect()
+}
+
+#[test]
+fn features_are_cached_once_and_keyed_by_attention() {
+    let f = fixture();
+    let a = prepared(f, true);
+    let b = prepared(f, true);
+    assert_eq!(
+        a.set.metas, b.set.metas,
+        "the second run reads the first's entry"
+    );
+    let plain = prepared(f, false);
+    assert_ne!(a.set.metas[0].key, plain.set.metas[0].key);
+    assert_eq!(a.set.transitions, plain.set.transitions);
+    // The boost changes the rows of frames that show a pedestrian, crossing or vehicle
+    // (every frame here shows the occluder), and never the speed column.
+    let d = a.set.feature_dim;
+    let (mut x, mut y) = (vec![0f32; d], vec![0f32; d]);
+    a.set.read_row(0, &mut x).expect("row");
+    plain.set.read_row(0, &mut y).expect("row");
+    assert_ne!(x[..d - 1], y[..d - 1]);
+    assert_eq!(x[d - 1], y[d - 1]);
+}
+
+#[test]
+fn a_short_iql_fit_lowers_the_td_error() {
+    let f = fixture();
+    let p = prepared(f, true);
+    let out = f.dir.join("iql-td");
+    let summary = fit::fit(&options(AlgoKind::Iql, 400, out.clone()), &p, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("fit");
+    let m = metrics(&out);
+    assert_eq!(m.len(), 16);
+    // The critic's loss is the squared TD error of the batches it trains on. (On held-out
+    // episodes the error first grows while Q climbs from 0 towards the returns' scale.)
+    let td = |i: usize| m[i]["critic_loss"].as_f64().expect("critic loss");
+    assert!(
+        td(15) < 0.7 * td(0),
+        "squared TD error of the training batches: {} over steps 1-25, {} over 376-400",
+        td(0),
+        td(15)
+    );
+    let held = m[15]["td_error_heldout"]
+        .as_f64()
+        .expect("held-out TD error");
+    assert!(held.is_finite() && held > 0.0);
+    assert_eq!(summary.td_error_heldout, Some(held));
+    for name in [
+        "policy.safetensors",
+        "config.toml",
+        "summary.json",
+        "encoder/encoder.safetensors",
+    ] {
+        assert!(out.join(name).exists(), "{name}");
+    }
+}
+
+#[test]
+fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
+    let f = fixture();
+    let p = prepared(f, true);
+    let whole = f.dir.join("iql-whole");
+    fit::fit(&options(AlgoKind::Iql, 120, whole.clone()), &p, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("fit");
+    let parts = f.dir.join("iql-parts");
+    let mut o = options(AlgoKind::Iql, 120, parts.clone());
+    let err = fit::fit(&o, &p, &mut |s| {
+        if s == 70 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    })
+    .expect_err("interrupted");
+    assert!(matches!(err, FitError::Interrupted(70)), "{err}");
+    assert!(!parts.join("policy.safetensors").exists());
+    // Without --resume the directory is refused; with it the run goes on.
+    assert!(matches!(
+        fit::fit(&o, &p, &mut |_| ControlFlow::Continue(())),
+        Err(FitError::Usage(_))
+    ));
+    o.resume = true;
+    fit::fit(&o, &p, &mut |_| ControlFlow::Continue(())).expect("resume");
+    assert_eq!(metrics(&whole), metrics(&parts));
+    assert!(
+        tensors(&whole.join("policy.safetensors")) == tensors(&parts.join("policy.safetensors")),
+        "the resumed run's policy differs from the uninterrupted run's"
+    );
+}
+
+/// A safetensors file's tensor table and bytes (its free-form metadata aside).
+fn tensors(path: &Path) -> (serde_json::Value, Vec<u8>) {
+    let bytes = std::fs::read(path).expect("safetensors");
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("header length")) as usize;
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).expect("header");
+    header
+        .as_object_mut()
+        .expect("table")
+        .remove("__metadata__");
+    (header, bytes[8 + n..].to_vec())
+}
+
+/// Rule-driven episodes the policy never saw: its actions where the rule driver brakes
+/// firmly for the scripted pedestrian on the road ahead, its actions while setting off
+/// on a clear road, and the rule driver's actions in the first set.
+fn probe(policy: &Policy) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let harl = harl::Config::default();
+    let options = ScenarioOptions {
+        traffic: Traffic::Low,
+        occlusion: Occlusion::Partial,
+    };
+    let (mut brake, mut go, mut rule) = (Vec::new(), Vec::new(), Vec::new());
+    for index in 0..3 {
+        let (mut sim, mut obs) = Sim::start(options, SEED + 1000, index);
+        let mut driver = policy::build(PolicyKind::Rule, &sim.info().layout, sim.policy_rng());
+        while obs.outcome.is_none() {
+            let grey = Grey {
+                width: 224,
+                height: 224,
+                data: obs.image.clone(),
+            };
+            let image = normalised_input(&grey, 224, &harl.model);
+            let speed = obs.ego.speed;
+            let frame = Frame {
+                image: &image,
+                map: &obs.semantic,
+                speed_mps: speed,
+            };
+            let action = policy.act(&[frame])[0];
+            let ego_front = sim.world().ego.front_x;
+            let on_road_ahead = obs.actors.iter().any(|a| {
+                a.scripted
+                    && a.on_road
+                    && a.position[0] > ego_front
+                    && a.position[0] - ego_front < 15.0
+            });
+            if obs.frame < 20 && !on_road_ahead {
+                // Setting off from standstill with the road clear.
+                go.push(action);
+            }
+            let rule_action = driver.act(&obs);
+            if on_road_ahead && speed > 1.0 && rule_action < -0.3 {
+                // The careful driver brakes firmly for the pedestrian.
+                brake.push(action);
+                rule.push(rule_action);
+            }
+            obs = sim.step(rule_action);
+        }
+    }
+    (brake, go, rule)
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+#[test]
+fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_does_not() {
+    let f = fixture();
+    let p = prepared(f, true);
+    let untrained = f.dir.join("bc-untrained");
+    fit::fit(
+        &options(AlgoKind::Bc, 1, untrained.clone()),
+        &p,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("fit");
+    let trained = f.dir.join("bc-trained");
+    fit::fit(
+        &options(AlgoKind::Bc, 1500, trained.clone()),
+        &p,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("fit");
+    let harl = harl::Config::default();
+    for (dir, should) in [(&trained, true), (&untrained, false)] {
+        let policy = Policy::load(dir, harl.clone()).expect("policy");
+        let (brake, go, rule) = probe(&policy);
+        assert!(
+            brake.len() >= 5 && go.len() >= 5,
+            "{} {}",
+            brake.len(),
+            go.len()
+        );
+        // Brakes (a negative action) for the pedestrian; accelerates on a clear road.
+        let ok = mean(&brake) < -0.05 && mean(&go) - mean(&brake) > 0.4;
+        assert_eq!(
+            ok,
+            should,
+            "{}: mean action {:.2} with a pedestrian on the road ahead (the rule driver's {:.2}), {:.2} on a clear road",
+            dir.display(),
+            mean(&brake),
+            mean(&rule),
+            mean(&go)
+        );
+    }
+}
+
+fn harl_train(args: &[&str]) -> (i32, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_harl-train"))
+        .args(args)
+        .env("HARL_CACHE_DIR", fixture().dir.join("cache"))
+        .output()
+        .expect("run harl-train");
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    (out.status.code().unwrap_or(-1), stderr)
+}
+
+#[test]
+fn bad_input_gets_one_line_and_the_documented_status() {
+    let f = fixture();
+    let s = |p: &Path| p.display().to_string();
+    let out = f.dir.join("bad");
+    // A log with no labels: exit 3, naming the log and the missing channel.
+    let (code, err) = harl_train(&[
+        "fit",
+        "--algo",
+        "iql",
+        "--data",
+        &s(&f.sim),
+        "--encoder",
+        &s(&f.encoder),
+        "--out",
+        &s(&out),
+        "--steps",
+        "5",
+    ]);
+    assert_eq!(code, 3, "{err}");
+    assert!(
+        err.contains("sim.mcap") && err.contains("/harl/reward"),
+        "{err}"
+    );
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(!out.exists(), "nothing written for a failed run");
+    // Not an encoder directory: exit 2.
+    let (code, err) = harl_train(&[
+        "fit",
+        "--algo",
+        "bc",
+        "--data",
+        &s(&f.log),
+        "--encoder",
+        &s(&f.dir),
+        "--out",
+        &s(&out),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("config.toml"), "{err}");
+    // A UDS share outside [0, 1]: exit 2.
+    let (code, err) = harl_train(&[
+        "fit",
+        "--algo",
+        "iql",
+        "--data",
+        &s(&f.log),
+        "--encoder",
+        &s(&f.encoder),
+        "--out",
+        &s(&out),
+        "--uds",
+        "1.5",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--uds"), "{err}");
+    // A policy directory of another format: exit 2, saying so.
+    let policy = f.dir.join("bad-policy");
+    fit::fit(
+        &options(AlgoKind::Bc, 2, policy.clone()),
+        &prepared(f, true),
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("fit");
+    let cp = policy.join("config.toml");
+    let text = std::fs::read_to_string(&cp).expect("config");
+    std::fs::write(&cp, text.replacen("format = 1", "format = 99", 1)).expect("write");
+    let (code, err) = harl_train(&["eval", "--policy", &s(&policy), "--episodes", "1"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("format 1, found 99"), "{err}");
+    // The training logs' own seed is refused for evaluation.
+    std::fs::write(&cp, text).expect("write");
+    let (code, err) = harl_train(&[
+        "eval",
+        "--policy",
+        &s(&policy),
+        "--episodes",
+        "1",
+        "--seed",
+        &SEED.to_string(),
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--seed"), "{err}");
+}
