@@ -15,7 +15,9 @@
 //! ([`crate::attention`]); the reduction is linear, so the boost reaches the code
 //! cell by cell.
 //!
-//! The width W of the stem and blocks is 64 in ResNet18; `--width` trades it for speed.
+//! The width W of the stem and blocks is 64 in ResNet18; the default is 32, which runs
+//! the frozen encoder in 15 ms a frame against 40 ms at 64 (burn's CPU backend, 2 cores,
+//! README "harl-train"), so that the collision test's 600 episodes stay within reach.
 
 use std::path::Path;
 
@@ -33,7 +35,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 pub struct EncoderConfig {
     /// Side of the input frame (harl's `model.input_size`).
     pub input: usize,
-    /// Channels of the stem and the blocks (ResNet18: 64).
+    /// Channels of the stem and the blocks (ResNet18: 64; default 32).
     pub width: usize,
     /// Channels of the code.
     pub code_channels: usize,
@@ -45,7 +47,7 @@ impl Default for EncoderConfig {
     fn default() -> Self {
         Self {
             input: 224,
-            width: 64,
+            width: 32,
             code_channels: 8,
             grid: 8,
         }

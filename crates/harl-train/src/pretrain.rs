@@ -50,7 +50,7 @@ impl Default for PretrainOptions {
     fn default() -> Self {
         Self {
             config: EncoderConfig::default(),
-            steps: 1500,
+            steps: 1000,
             batch_size: 8,
             learning_rate: 1e-3,
             seed: 0,
