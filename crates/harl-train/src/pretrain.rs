@@ -3,7 +3,8 @@
 //!
 //! Frames stream from the logs on a reader thread (through a bounded channel) into a
 //! shuffle buffer of at most [`PretrainOptions::buffer`] frames; each step replaces
-//! half a batch of the buffer with fresh frames and trains on a batch drawn from it,
+//! [`PretrainOptions::refresh`] frames of the buffer with fresh ones and trains on a
+//! batch drawn from it,
 //! so memory stays bounded whatever the data's size. A dataset smaller than the buffer
 //! is held whole after the first pass and read once.
 
@@ -40,6 +41,10 @@ pub struct PretrainOptions {
     pub seed: u64,
     /// Frames the shuffle buffer holds.
     pub buffer: usize,
+    /// Fresh frames swapped into the buffer each step (reading a frame costs about a
+    /// millisecond, a step about a second: the default passes over 32,000 frames in
+    /// 1000 steps, so every log of a 100-episode dataset is seen).
+    pub refresh: usize,
     /// A metrics line every this many steps.
     pub log_every: u64,
     /// ENC_DIR.
@@ -55,6 +60,7 @@ impl Default for PretrainOptions {
             learning_rate: 1e-3,
             seed: 0,
             buffer: 1024,
+            refresh: 32,
             log_every: 50,
             out: PathBuf::from("encoder"),
         }
@@ -212,7 +218,7 @@ pub fn pretrain(
         .map_err(|e| FitError::Io(format!("{}: {e}", metrics_path.display())))?;
     let (mut sum, mut since) = (0.0, 0u64);
     let (mut first_loss, mut last_loss) = (None, 0.0);
-    let fresh = (options.batch_size / 2).max(1);
+    let fresh = options.refresh.max(1);
     for step in 1..=options.steps {
         if let Some(rx) = &source {
             for _ in 0..fresh {
