@@ -5,8 +5,9 @@
 //! its semantic map and the ego speed; its action and reward come from the frame's
 //! `/harl/reward` label. The log is read once, as a stream. The labeller writes a frame's
 //! label after the frame's own image and map (and after later input messages), in frame
-//! order, so a frame is final when its label arrives: the buffer holds the undecoded
-//! messages between the newest label and the reader, and never more than [`WINDOW_NS`]
+//! order, so a frame is final once a later frame's label arrives (its own label may come
+//! before the copy of its own image): the buffer holds the undecoded messages from the
+//! second-newest label to the reader, and never more than [`WINDOW_NS`]
 //! of log time (older frames that got no label are dropped).
 //!
 //! Episodes end at the simulator's `/sim/episode` END markers (success and collision are
@@ -369,15 +370,18 @@ impl<'a> DatasetReader<'a> {
                             }
                         },
                     }
-                    // Labels come in frame order: a label at t makes every frame up to t
-                    // final. Frames far behind the newest message that got no label never do.
+                    // Labels come in frame order: a label at t makes every earlier frame
+                    // final. Frame t itself waits for the next label (or the log's end):
+                    // the labeller may write a frame's label before the copy of that
+                    // frame's own image or map (seen under load). Frames far behind the
+                    // newest message that got no label never become final.
                     let horizon = if labelled {
                         t
                     } else {
                         t.saturating_sub(WINDOW_NS)
                     };
                     while let Some((&first, _)) = pending.first_key_value() {
-                        if first > horizon || (!labelled && first == horizon) {
+                        if first >= horizon {
                             break;
                         }
                         if let Some((time, p)) = pending.pop_first() {
