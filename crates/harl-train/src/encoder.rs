@@ -225,22 +225,6 @@ pub fn save(model: &AutoEncoder, path: &Path) -> Result<(), String> {
 
 /// Loads weights saved by [`save`] into a model of the same shape.
 pub fn load(mut model: AutoEncoder, path: &Path) -> Result<AutoEncoder, String> {
-    use burn::store::{ModuleSnapshot, SafetensorsStore};
-    let mut store = SafetensorsStore::from_file(path);
-    let result = model
-        .load_from(&mut store)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
-    if !result.missing.is_empty() {
-        return Err(format!(
-            "{}: expected the weights of an encoder of this shape, found none for {}",
-            path.display(),
-            result
-                .missing
-                .iter()
-                .map(|(p, _)| p.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ));
-    }
+    crate::nets::load_safetensors(&mut model, path, "the weights of an encoder of this shape")?;
     Ok(model)
 }

@@ -11,7 +11,6 @@
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
-use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
 use harl::Config;
 use harl::segment::preprocess::{Grey, normalised_input};
@@ -80,22 +79,7 @@ impl Policy {
         let device = Device::flex();
         let mut actor = Actor::new(config.feature_dim, &device);
         let wp = dir.join("policy.safetensors");
-        let mut store = SafetensorsStore::from_file(&wp);
-        let applied = actor
-            .load_from(&mut store)
-            .map_err(|e| format!("{}: {e}", wp.display()))?;
-        if !applied.missing.is_empty() {
-            return Err(format!(
-                "{}: expected the policy's weights, found none for {}",
-                wp.display(),
-                applied
-                    .missing
-                    .iter()
-                    .map(|(p, _)| p.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            ));
-        }
+        crate::nets::load_safetensors(&mut actor, &wp, "the policy's weights")?;
         Ok(Self {
             config,
             actor: actor.valid(),

@@ -163,3 +163,25 @@ pub fn soft_update<M: Module>(target: M, online: &M, tau: f64) -> M {
         tau,
     })
 }
+
+/// Loads safetensors weights into `model` in place; every parameter must be in the file
+/// (`what` names the weights in the error).
+pub fn load_safetensors<M: burn::store::ModuleSnapshot>(
+    model: &mut M,
+    path: &std::path::Path,
+    what: &str,
+) -> Result<(), String> {
+    let mut store = burn::store::SafetensorsStore::from_file(path);
+    let result = model
+        .load_from(&mut store)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    if result.missing.is_empty() {
+        return Ok(());
+    }
+    let missing: Vec<&str> = result.missing.iter().map(|(p, _)| p.as_str()).collect();
+    Err(format!(
+        "{}: expected {what}, found none for {}",
+        path.display(),
+        missing.join(", ")
+    ))
+}

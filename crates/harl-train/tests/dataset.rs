@@ -1,9 +1,9 @@
 //! The dataset on real logs: episodes written by harl's simulator, labelled by harl.
 
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+mod common;
 
-use harl::pipeline::{LabelOptions, Quiet};
+use std::path::{Path, PathBuf};
+
 use harl::sim::{Occlusion, PolicyKind, RunOptions, ScenarioOptions, Traffic};
 use harl_train::dataset::{DatasetError, DatasetOptions, DatasetReader, End, Transition};
 
@@ -28,27 +28,7 @@ fn labelled(dir: &Path, episodes: u32, policy: PolicyKind) -> (harl::sim::RunSum
     };
     let summary = harl::sim::simulate_file(&sim, &options).expect("simulate");
     let out = dir.join("labelled.mcap");
-    let config = harl::Config::default();
-    let label = LabelOptions {
-        write_options: harl::mcap_io::write_options(&config.output, 1),
-        config,
-        sidecar: false,
-        recover: false,
-        input_name: String::new(),
-        summary: None,
-        source: harl::segment::Source::GroundTruth,
-        write_semantic: false,
-        metadata: Default::default(),
-        allow_empty: false,
-    };
-    let input = harl::files::open_input(sim.to_str().expect("utf-8 path")).expect("open");
-    harl::files::label_paths(
-        input,
-        out.to_str().expect("utf-8 path"),
-        label,
-        Arc::new(Quiet),
-    )
-    .expect("label");
+    common::label(&sim, &out);
     (summary, out)
 }
 

@@ -2,12 +2,13 @@
 //! pretrained on them, IQL and BC fitted, the policy put in the simulator, and the
 //! binary's answers to bad input.
 
+mod common;
+
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 
-use harl::pipeline::{LabelOptions, Quiet};
 use harl::segment::preprocess::{Grey, normalised_input};
 use harl::sim::policy;
 use harl::sim::{Occlusion, PolicyKind, RunOptions, ScenarioOptions, Sim, Traffic};
@@ -48,22 +49,7 @@ fn fixture() -> &'static Fixture {
         };
         harl::sim::simulate_file(&sim, &options).expect("simulate");
         let log = dir.join("labelled.mcap");
-        let config = harl::Config::default();
-        let label = LabelOptions {
-            write_options: harl::mcap_io::write_options(&config.output, 1),
-            config,
-            sidecar: false,
-            recover: false,
-            input_name: String::new(),
-            summary: None,
-            source: harl::segment::Source::GroundTruth,
-            write_semantic: false,
-            metadata: Default::default(),
-            allow_empty: false,
-        };
-        let input = harl::files::open_input(sim.to_str().expect("utf-8")).expect("open");
-        harl::files::label_paths(input, log.to_str().expect("utf-8"), label, Arc::new(Quiet))
-            .expect("label");
+        common::label(&sim, &log);
         let encoder = dir.join("encoder");
         let options = PretrainOptions {
             config: EncoderConfig {
