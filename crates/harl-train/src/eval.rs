@@ -8,7 +8,7 @@
 //! simulators; an episode depends only on (setting, seed, index), so the lanes change
 //! nothing but the speed.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::module::Module;
 use burn::tensor::Device;
@@ -279,9 +279,4 @@ pub fn all_settings() -> Vec<Setting> {
         }
     }
     v
-}
-
-/// The policy directory as given.
-pub fn policy_name(dir: &Path) -> String {
-    PathBuf::from(dir).display().to_string()
 }

@@ -288,7 +288,7 @@ fn eval_cmd(
         .collect();
     bar.finish_and_clear();
     let report = Report {
-        policy: eval::policy_name(dir),
+        policy: dir.display().to_string(),
         seed,
         cells,
     };
