@@ -35,13 +35,7 @@ pub struct Policy {
 impl Policy {
     /// Loads DIR (`harl-train fit` output).
     pub fn load(dir: &Path, harl: Config) -> Result<Self, String> {
-        let cp = dir.join("config.toml");
-        let text = std::fs::read_to_string(&cp).map_err(|e| {
-            format!(
-                "{}: cannot read: {e} (expected a directory written by `harl-train fit`)",
-                cp.display()
-            )
-        })?;
+        let (cp, text) = crate::features::read_config(dir, "fit")?;
         let format: toml::Table = toml::from_str(&text).map_err(|e| {
             format!(
                 "{}: expected a policy configuration, found {}",

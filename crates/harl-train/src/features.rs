@@ -120,15 +120,21 @@ impl Featurizer {
     }
 }
 
-/// The config and weights of an encoder directory, checked.
-pub fn read_encoder_dir(dir: &Path) -> Result<(EncoderConfig, PathBuf), String> {
+/// DIR/config.toml of a directory `harl-train COMMAND` writes: its path and text.
+pub fn read_config(dir: &Path, command: &str) -> Result<(PathBuf, String), String> {
     let cp = dir.join("config.toml");
     let text = std::fs::read_to_string(&cp).map_err(|e| {
         format!(
-            "{}: cannot read: {e} (expected a directory written by `harl-train encoder`)",
+            "{}: cannot read: {e} (expected a directory written by `harl-train {command}`)",
             cp.display()
         )
     })?;
+    Ok((cp, text))
+}
+
+/// The config and weights of an encoder directory, checked.
+pub fn read_encoder_dir(dir: &Path) -> Result<(EncoderConfig, PathBuf), String> {
+    let (cp, text) = read_config(dir, "encoder")?;
     let file: EncoderFile = toml::from_str(&text).map_err(|e| {
         format!(
             "{}: expected an encoder configuration, found {}",
