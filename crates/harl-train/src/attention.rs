@@ -35,6 +35,21 @@ pub fn gain(map: &[u8], size: usize, cube: usize, classes: &Classes, w: &Attenti
     out
 }
 
+/// The gain's maximum over each cell of a `grid * grid` partition of the `cube * cube`
+/// gain, row-major.
+pub fn pooled(gain: &[f32], cube: usize, grid: usize) -> Vec<f32> {
+    debug_assert_eq!(gain.len(), cube * cube);
+    let k = cube / grid;
+    let mut out = vec![f32::MIN; grid * grid];
+    for (y, row) in gain.chunks_exact(cube).enumerate() {
+        for (x, &g) in row.iter().enumerate() {
+            let cell = &mut out[(y / k) * grid + x / k];
+            *cell = cell.max(g);
+        }
+    }
+    out
+}
+
 /// Bilinear taps for resizing `src` samples to `dst`, half-pixel centres, clamped at
 /// the edges: (first, second, weight of the second).
 fn taps(src: usize, dst: usize) -> Vec<(usize, usize, f32)> {
@@ -55,6 +70,16 @@ mod tests {
 
     fn setup() -> (Classes, Attention) {
         (Classes::default(), Attention::default())
+    }
+
+    #[test]
+    fn pooled_takes_each_cells_largest_gain() {
+        let mut g = vec![1f32; 16];
+        g[4 + 1] = 2.0; // row 1, column 1: cell (0, 0)
+        g[2 * 4 + 3] = 1.5; // row 2, column 3: cell (1, 1)
+        g[3 * 4 + 2] = 1.75; // row 3, column 2: cell (1, 1)
+        assert_eq!(pooled(&g, 4, 2), vec![2.0, 1.0, 1.0, 1.75]);
+        assert_eq!(pooled(&g, 4, 1), vec![2.0]);
     }
 
     #[test]

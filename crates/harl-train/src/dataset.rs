@@ -7,8 +7,10 @@
 //! label after the frame's own image and map (and after later input messages), in frame
 //! order, so a frame is final once a later frame's label arrives (its own label may come
 //! before the copy of its own image): the buffer holds the undecoded messages from the
-//! second-newest label to the reader, and never more than [`WINDOW_NS`]
-//! of log time (older frames that got no label are dropped).
+//! second-newest label to the reader. How far labels trail their frames in the file
+//! depends on how busy the labeller was (its copy-through runs ahead of the UNet and the
+//! risk tracker), so the buffer is bounded by frames, not log time: at most
+//! [`MAX_WAITING_FRAMES`] frames wait for a label; past that the oldest is dropped.
 //!
 //! Episodes end at the simulator's `/sim/episode` END markers (success and collision are
 //! terminal, timeout is not), at a collision (`/sim/collision`), at a gap between
@@ -26,9 +28,9 @@ use harl::mcap_io::{Item, RecordReader};
 use harl::proto::harl::v1::{Episode, RewardLabel, episode};
 use prost::Message as _;
 
-/// The most log time the buffer spans: a frame this far behind the newest message that
-/// has no label yet never gets one (the labeller's lag is a few seconds at most).
-pub const WINDOW_NS: u64 = 30_000_000_000;
+/// The most camera frames that wait for their labels (undecoded: about 80 KB each for
+/// the simulator's frames and maps). A frame pushed out gets no transition.
+pub const MAX_WAITING_FRAMES: usize = 1024;
 
 /// How logs become transitions.
 #[derive(Debug, Clone)]
@@ -243,6 +245,7 @@ impl<'a> DatasetReader<'a> {
         let mut channels: BTreeMap<u16, ChannelKind> = BTreeMap::new();
         let mut seen = (false, false, false);
         let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
+        let mut waiting = 0usize;
         let mut episode = EpisodeState {
             number: self.next_episode,
             last: None,
@@ -356,7 +359,12 @@ impl<'a> DatasetReader<'a> {
                             }
                         }
                         ChannelKind::Decoder(d) => match d.role {
-                            Role::Camera => slot.image = Some((header.channel_id, data)),
+                            Role::Camera => {
+                                if slot.image.is_none() {
+                                    waiting += 1;
+                                }
+                                slot.image = Some((header.channel_id, data));
+                            }
                             Role::Semantic => slot.map = Some((header.channel_id, data)),
                             _ => {
                                 let v = d
@@ -373,18 +381,13 @@ impl<'a> DatasetReader<'a> {
                     // Labels come in frame order: a label at t makes every earlier frame
                     // final. Frame t itself waits for the next label (or the log's end):
                     // the labeller may write a frame's label before the copy of that
-                    // frame's own image or map (seen under load). Frames far behind the
-                    // newest message that got no label never become final.
-                    let horizon = if labelled {
-                        t
-                    } else {
-                        t.saturating_sub(WINDOW_NS)
-                    };
+                    // frame's own image or map (seen under load).
                     while let Some((&first, _)) = pending.first_key_value() {
-                        if first >= horizon {
+                        if !(labelled && first < t) && waiting <= MAX_WAITING_FRAMES {
                             break;
                         }
                         if let Some((time, p)) = pending.pop_first() {
+                            waiting -= usize::from(p.image.is_some());
                             self.settle(time, p, &channels, &mut episode, &mut open, sink)
                                 .map_err(decode_error)?;
                         }

@@ -3,7 +3,9 @@
 //!
 //! ```text
 //! grey 1x224x224 -> conv7x7/2 + BN + ReLU -> maxpool3/2 -> 2 basic blocks  = Z_c  W x 56 x 56
-//! Z_c (x attention gain) -> 1x1 conv to C channels -> mean over 7x7 cells = code C x 8 x 8
+//! Z_c (x attention gain) -> 1x1 conv to C channels -> max over 7x7 cells = code C x 8 x 8
+//! code -> max over 4x4 cells                                            = policy's code C x 2 x 2
+//! attention gain (56 x 56)  -> max over 4x4 cells                     = gain grid 14 x 14
 //! code -> (upsample, conv3x3, ReLU) x 3 -> upsample, conv3x3 -> 1x224x224 (decoder, training only)
 //! ```
 //!
@@ -14,6 +16,15 @@
 //! describe the frame. For RL the cube is boosted by the masks before the 1x1 reduction
 //! ([`crate::attention`]); the reduction is linear, so the boost reaches the code
 //! cell by cell.
+//!
+//! The gain grid is the attention itself, pooled: how much each part of the frame was
+//! boosted, so where pedestrians, the crossing and vehicles are reaches the policy
+//! even though the autoencoder's code spends little of itself on a pedestrian (a few
+//! hundred pixels of the frame). Measured on 24,410 simulator frames (README
+//! "harl-train"): an MLP probe tells "pedestrian on the road" (F_p = 1) at 0.66
+//! balanced accuracy from the code with speed, 0.71 from the speed alone, 0.86 from the
+//! gain grid with speed; the channel mean of the boosted cube pooled the same way gave
+//! 0.77 (the cube's own activity varies too much across the frame).
 //!
 //! The width W of the stem and blocks is 64 in ResNet18; the default is 32, which runs
 //! the frozen encoder in 15 ms a frame against 40 ms at 64 (burn's CPU backend, 2 cores,
@@ -41,6 +52,22 @@ pub struct EncoderConfig {
     pub code_channels: usize,
     /// Cells per side of the code's grid.
     pub grid: usize,
+    /// Cells per side of the attention's gain grid that follows the code in a feature
+    /// row (the gain max-pooled per cell, [`crate::attention::pooled`]); 0 for none.
+    #[serde(default = "default_gain_grid")]
+    pub gain_grid: usize,
+    /// Cells per side of the code as the policy reads it: the code's grid max-pooled
+    /// down to this (a divisor of `grid`).
+    #[serde(default = "default_feature_grid")]
+    pub feature_grid: usize,
+}
+
+fn default_feature_grid() -> usize {
+    EncoderConfig::default().feature_grid
+}
+
+fn default_gain_grid() -> usize {
+    EncoderConfig::default().gain_grid
 }
 
 impl Default for EncoderConfig {
@@ -50,6 +77,8 @@ impl Default for EncoderConfig {
             width: 32,
             code_channels: 8,
             grid: 8,
+            gain_grid: 14,
+            feature_grid: 2,
         }
     }
 }
@@ -65,6 +94,16 @@ impl EncoderConfig {
         self.code_channels * self.grid * self.grid
     }
 
+    /// Floats of the code as the policy reads it.
+    pub fn feature_code_dim(&self) -> usize {
+        self.code_channels * self.feature_grid * self.feature_grid
+    }
+
+    /// Floats of the gain grid.
+    pub fn gain_dim(&self) -> usize {
+        self.gain_grid * self.gain_grid
+    }
+
     /// Checks the shape before any work.
     pub fn validate(&self) -> Result<(), String> {
         if self.input == 0 || !self.input.is_multiple_of(4) {
@@ -78,6 +117,19 @@ impl EncoderConfig {
                 "encoder grid: expected a divisor of the cube side {}, found {}",
                 self.cube(),
                 self.grid
+            ));
+        }
+        if self.feature_grid == 0 || !self.grid.is_multiple_of(self.feature_grid) {
+            return Err(format!(
+                "encoder feature_grid: expected a divisor of the code's grid {}, found {}",
+                self.grid, self.feature_grid
+            ));
+        }
+        if self.gain_grid != 0 && !self.cube().is_multiple_of(self.gain_grid) {
+            return Err(format!(
+                "encoder gain_grid: expected 0 or a divisor of the cube side {}, found {}",
+                self.cube(),
+                self.gain_grid
             ));
         }
         if self.width == 0 || self.code_channels == 0 {
@@ -131,6 +183,18 @@ pub struct AutoEncoder {
     decoder: Vec<Conv2d>,
 }
 
+/// The encoder's layers, read by the ONNX export ([`crate::onnx`]).
+pub struct Parts<'a> {
+    /// The 7x7 stem convolution.
+    pub stem: &'a Conv2d,
+    /// Its batch norm.
+    pub stem_bn: &'a BatchNorm,
+    /// Each basic block's convolutions and batch norms.
+    pub blocks: Vec<(&'a Conv2d, &'a BatchNorm, &'a Conv2d, &'a BatchNorm)>,
+    /// The 1x1 reduction to the code's channels.
+    pub reduce: &'a Conv2d,
+}
+
 /// Channels of the decoder's stages.
 const DECODER: [usize; 3] = [32, 32, 16];
 
@@ -154,6 +218,20 @@ impl AutoEncoder {
             blocks: vec![Block::new(c.width, device), Block::new(c.width, device)],
             reduce: Conv2dConfig::new([c.width, c.code_channels], [1, 1]).init(device),
             decoder,
+        }
+    }
+
+    /// The layers the frozen encoder runs.
+    pub fn parts(&self) -> Parts<'_> {
+        Parts {
+            stem: &self.stem,
+            stem_bn: &self.stem_bn,
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| (&b.conv1, &b.bn1, &b.conv2, &b.bn2))
+                .collect(),
+            reduce: &self.reduce,
         }
     }
 
@@ -197,11 +275,16 @@ impl AutoEncoder {
         h
     }
 
-    /// Mean squared reconstruction error of a batch [B, 1, S, S].
-    pub fn loss(&self, x: Tensor<4>, grid: usize) -> Tensor<1> {
+    /// Squared reconstruction error of a batch [B, 1, S, S]: the mean, or the mean
+    /// weighted by `weights` (same shape) when given.
+    pub fn loss(&self, x: Tensor<4>, grid: usize, weights: Option<Tensor<4>>) -> Tensor<1> {
         let [_, _, side, _] = x.dims();
         let r = self.decode(self.code(self.cube(x.clone()), grid), side);
-        (r - x).powi_scalar(2).mean()
+        let e = (r - x).powi_scalar(2);
+        match weights {
+            None => e.mean(),
+            Some(w) => (e * w.clone()).sum() / w.sum(),
+        }
     }
 }
 
@@ -227,4 +310,24 @@ pub fn save(model: &AutoEncoder, path: &Path) -> Result<(), String> {
 pub fn load(mut model: AutoEncoder, path: &Path) -> Result<AutoEncoder, String> {
     crate::nets::load_safetensors(&mut model, path, "the weights of an encoder of this shape")?;
     Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gain_grid_must_divide_the_cube() {
+        let c = EncoderConfig {
+            gain_grid: 5,
+            ..EncoderConfig::default()
+        };
+        assert!(c.validate().unwrap_err().contains("gain_grid"));
+        let none = EncoderConfig {
+            gain_grid: 0,
+            ..EncoderConfig::default()
+        };
+        assert_eq!(none.gain_dim(), 0);
+        none.validate().unwrap();
+    }
 }

@@ -83,14 +83,14 @@ impl Policy {
     }
 
     /// The actions for a batch of frames.
-    pub fn act(&self, frames: &[Frame<'_>]) -> Vec<f64> {
+    pub fn act(&self, frames: &[Frame<'_>]) -> Result<Vec<f64>, String> {
         let d = self.config.feature_dim;
-        let mut rows = self.featurizer.rows(frames);
+        let mut rows = self.featurizer.rows(frames)?;
         for row in rows.chunks_exact_mut(d) {
             self.config.normalisation.apply(row);
         }
         let mean = self.actor.mean(matrix(rows, d, &self.device));
-        values(mean).into_iter().map(f64::from).collect()
+        Ok(values(mean).into_iter().map(f64::from).collect())
     }
 }
 
@@ -147,7 +147,22 @@ pub fn run_setting(
     episodes: u64,
     seed: u64,
     progress: &mut dyn FnMut(),
-) -> Cell {
+) -> Result<Cell, String> {
+    run_setting_in_lanes(policy, harl, setting, episodes, seed, LANES, progress)
+}
+
+/// [`run_setting`] with `lanes` episodes side by side (the result does not depend on
+/// it: a test holds it).
+pub fn run_setting_in_lanes(
+    policy: &Policy,
+    harl: &Config,
+    setting: Setting,
+    episodes: u64,
+    seed: u64,
+    lanes: usize,
+    progress: &mut dyn FnMut(),
+) -> Result<Cell, String> {
+    let width = lanes.max(1) as u64;
     let options = ScenarioOptions {
         traffic: setting.traffic,
         occlusion: setting.occlusion,
@@ -161,7 +176,7 @@ pub fn run_setting(
         let (sim, obs) = Sim::start(options, seed, i);
         Lane { sim, obs }
     };
-    while next < episodes.min(LANES as u64) {
+    while next < episodes.min(width) {
         lanes.push(start(next));
         next += 1;
     }
@@ -190,10 +205,11 @@ pub fn run_setting(
                     .map_or(l.obs.ego.speed, |s| s.speed_mps),
             })
             .collect();
-        let actions = policy.act(&frames);
-        let mut i = 0;
-        while i < lanes.len() {
-            let lane = &mut lanes[i];
+        let actions = policy.act(&frames)?;
+        // Every lane steps on its own action; finished lanes are then replaced by the
+        // next episodes in order, or dropped once none are left.
+        let mut done = Vec::new();
+        for (i, lane) in lanes.iter_mut().enumerate() {
             lane.obs = lane.sim.step(actions[i]);
             if let Some(outcome) = lane.obs.outcome {
                 match outcome {
@@ -203,19 +219,24 @@ pub fn run_setting(
                 }
                 stops.extend(lane.sim.stats().stopping_distance_m);
                 progress();
-                if next < episodes {
-                    lanes[i] = start(next);
-                    next += 1;
-                } else {
-                    lanes.swap_remove(i);
-                    continue;
-                }
+                done.push(i);
             }
-            i += 1;
+        }
+        let mut drop = Vec::new();
+        for i in done {
+            if next < episodes {
+                lanes[i] = start(next);
+                next += 1;
+            } else {
+                drop.push(i);
+            }
+        }
+        for i in drop.into_iter().rev() {
+            lanes.swap_remove(i);
         }
     }
     let n = episodes.max(1) as f64;
-    Cell {
+    Ok(Cell {
         traffic: setting.traffic.name().to_string(),
         occlusion: setting.occlusion.name().to_string(),
         episodes,
@@ -227,7 +248,7 @@ pub fn run_setting(
         } else {
             Some(stops.iter().sum::<f64>() / stops.len() as f64)
         },
-    }
+    })
 }
 
 /// The table of a report, one line per setting, rates in percent.

@@ -10,6 +10,8 @@ use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 use burn::module::Module;
+use burn::tensor::module::max_pool2d;
+use burn::tensor::ops::MaxPoolOptions;
 use burn::tensor::{Device, Tensor, TensorData};
 use harl::Config;
 
@@ -18,6 +20,7 @@ use crate::cache::{self, CacheError, EntryWriter, Meta, Record};
 use crate::dataset::{DatasetError, DatasetOptions, DatasetReader, Observation, Transition};
 use crate::encoder::{self, AutoEncoder, EncoderConfig};
 use crate::nets::values;
+use crate::onnx::{self, TractEncoder};
 
 /// Frames encoded per forward pass.
 pub const BATCH: usize = 16;
@@ -45,6 +48,8 @@ impl<'a> From<&'a Observation> for Frame<'a> {
 /// The frozen encoder with the attention settings: frames in, feature rows out.
 pub struct Featurizer {
     model: AutoEncoder,
+    tract: TractEncoder,
+    threads: usize,
     /// The encoder's shape.
     pub config: EncoderConfig,
     /// sha256 of the encoder's weights file.
@@ -61,6 +66,8 @@ impl Featurizer {
         let (config, weights) = read_encoder_dir(dir)?;
         let device = Device::flex();
         let model = encoder::load(AutoEncoder::new(&config, &device), &weights)?.valid();
+        let tract = TractEncoder::new(&onnx::export(&model, &config), &config)?;
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         let encoder_sha256 = cache::file_sha256(&weights).map_err(|e| e.to_string())?;
         if config.input != harl.model.input_size as usize {
             return Err(format!(
@@ -71,6 +78,8 @@ impl Featurizer {
         }
         Ok(Self {
             model,
+            tract,
+            threads,
             config,
             encoder_sha256,
             attention,
@@ -79,41 +88,91 @@ impl Featurizer {
         })
     }
 
-    /// Floats per row: the code, then the speed.
+    /// Floats per row: the code (pooled to `feature_grid`), the gain grid, then the
+    /// speed.
     pub fn dim(&self) -> usize {
-        self.config.code_dim() + 1
+        self.config.feature_code_dim() + self.config.gain_dim() + 1
     }
 
-    /// One row per frame, concatenated.
-    pub fn rows(&self, frames: &[Frame<'_>]) -> Vec<f32> {
+    /// The gain of each cube cell of a frame: the attention's, or ones for the plain
+    /// cube.
+    fn gain(&self, map: &[u8]) -> Vec<f32> {
+        let cube = self.config.cube();
+        if !self.attention {
+            return vec![1.0; cube * cube];
+        }
+        let size = self.harl.classes.map_size as usize;
+        attention::gain(map, size, cube, &self.harl.classes, &self.harl.attention)
+    }
+
+    fn push_gain_grid(&self, gain: &[f32], out: &mut Vec<f32>) {
+        if self.config.gain_grid > 0 {
+            let c = &self.config;
+            out.extend(attention::pooled(gain, c.cube(), c.gain_grid));
+        }
+    }
+
+    /// One row per frame, concatenated: the encoder run by tract on the available
+    /// cores, a frame at a time each.
+    pub fn rows(&self, frames: &[Frame<'_>]) -> Result<Vec<f32>, String> {
+        let dim = self.dim();
+        let per = frames.len().div_ceil(self.threads.max(1)).max(1);
+        let parts: Vec<Result<Vec<f32>, String>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = frames
+                .chunks(per)
+                .map(|chunk| {
+                    scope.spawn(move || {
+                        let mut session = self.tract.session()?;
+                        let mut out = Vec::with_capacity(chunk.len() * dim);
+                        for f in chunk {
+                            let gain = self.gain(f.map);
+                            session.run(f.image, &gain, &mut out)?;
+                            self.push_gain_grid(&gain, &mut out);
+                            out.push(f.speed_mps as f32);
+                        }
+                        Ok(out)
+                    })
+                })
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| {
+                    h.join()
+                        .unwrap_or_else(|_| Err("an encoder thread panicked".into()))
+                })
+                .collect()
+        });
+        let mut rows = Vec::with_capacity(frames.len() * dim);
+        for p in parts {
+            rows.extend(p?);
+        }
+        Ok(rows)
+    }
+
+    /// The same rows computed by burn, the encoder's own implementation: the reference
+    /// the tract graph is tested against.
+    pub fn rows_burn(&self, frames: &[Frame<'_>]) -> Vec<f32> {
         let c = &self.config;
         let (side, cube) = (c.input, c.cube());
         let images: Vec<&[f32]> = frames.iter().map(|f| f.image).collect();
         let x = encoder::frames(&images, side, &self.device);
+        let gains: Vec<Vec<f32>> = frames.iter().map(|f| self.gain(f.map)).collect();
         let mut z = self.model.cube(x);
         if self.attention {
-            let size = self.harl.classes.map_size as usize;
-            let mut g = Vec::with_capacity(frames.len() * cube * cube);
-            for f in frames {
-                g.extend(attention::gain(
-                    f.map,
-                    size,
-                    cube,
-                    &self.harl.classes,
-                    &self.harl.attention,
-                ));
-            }
             let g: Tensor<4> = Tensor::from_data(
-                TensorData::new(g, [frames.len(), 1, cube, cube]),
+                TensorData::new(gains.concat(), [frames.len(), 1, cube, cube]),
                 &self.device,
             );
             z = z * g;
         }
-        let code = values(self.model.code(z, c.grid));
-        let n = c.code_dim();
+        let k = c.grid / c.feature_grid;
+        let code = max_pool2d(self.model.code(z, c.grid), MaxPoolOptions::new([k, k]));
+        let code = values(code);
+        let n = c.feature_code_dim();
         let mut out = Vec::with_capacity(frames.len() * self.dim());
         for (i, f) in frames.iter().enumerate() {
             out.extend_from_slice(&code[i * n..(i + 1) * n]);
+            self.push_gain_grid(&gains[i], &mut out);
             out.push(f.speed_mps as f32);
         }
         out
@@ -183,6 +242,9 @@ pub enum FeatureError {
     /// A log cannot be opened.
     #[error("{0}")]
     Open(String),
+    /// The encoder failed on a frame.
+    #[error("{0}")]
+    Encoder(String),
 }
 
 impl FeatureError {
@@ -190,14 +252,15 @@ impl FeatureError {
     pub fn exit_code(&self) -> i32 {
         match self {
             Self::Dataset(_) | Self::Open(_) => 3,
-            Self::Cache(_) => 1,
+            Self::Cache(_) | Self::Encoder(_) => 1,
         }
     }
 }
 
-fn options_key(options: &DatasetOptions) -> String {
+fn options_key(options: &DatasetOptions, encoder: &EncoderConfig) -> String {
     let config = toml::to_string(&options.config).unwrap_or_default();
-    format!("gap_s={} config={config}", options.gap_s)
+    let encoder = toml::to_string(encoder).unwrap_or_default();
+    format!("gap_s={} config={config} encoder={encoder}", options.gap_s)
 }
 
 /// The cache entries of `logs` (built where missing), in order. `progress` hears of
@@ -209,7 +272,7 @@ pub fn entries(
     dir: &Path,
     progress: &mut dyn FnMut(&str, u64),
 ) -> Result<Vec<Meta>, FeatureError> {
-    let opts = options_key(options);
+    let opts = options_key(options, &featurizer.config);
     let mut metas = Vec::new();
     for log in logs {
         let name = log.display().to_string();
@@ -269,7 +332,7 @@ fn build_entry(
         state.error = Some(e);
     }
     if let Some(e) = state.error {
-        return Err(e.into());
+        return Err(e);
     }
     let report = reader.finish();
     let meta = Meta {
@@ -296,7 +359,7 @@ struct Builder<'a> {
     /// next state.
     last: Option<(u64, u32)>,
     next_row: u32,
-    error: Option<CacheError>,
+    error: Option<FeatureError>,
 }
 
 impl Builder<'_> {
@@ -313,7 +376,7 @@ impl Builder<'_> {
         row
     }
 
-    fn push(&mut self, t: Transition, progress: &mut dyn FnMut(u64)) -> Result<(), CacheError> {
+    fn push(&mut self, t: Transition, progress: &mut dyn FnMut(u64)) -> Result<(), FeatureError> {
         let obs = self.row_of(&t.obs);
         let next = if t.terminal {
             obs
@@ -334,12 +397,15 @@ impl Builder<'_> {
         Ok(())
     }
 
-    fn flush(&mut self, progress: &mut dyn FnMut(u64)) -> Result<(), CacheError> {
+    fn flush(&mut self, progress: &mut dyn FnMut(u64)) -> Result<(), FeatureError> {
         if self.queue.is_empty() {
             return Ok(());
         }
         let frames: Vec<Frame<'_>> = self.queue.iter().map(Frame::from).collect();
-        let rows = self.featurizer.rows(&frames);
+        let rows = self
+            .featurizer
+            .rows(&frames)
+            .map_err(FeatureError::Encoder)?;
         for row in rows.chunks_exact(self.featurizer.dim()) {
             self.writer.push_row(row)?;
         }

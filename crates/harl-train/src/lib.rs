@@ -18,4 +18,5 @@ pub mod eval;
 pub mod features;
 pub mod fit;
 pub mod nets;
+pub mod onnx;
 pub mod pretrain;

@@ -45,6 +45,10 @@ pub struct PretrainOptions {
     /// millisecond, a step about a second: the default passes over 32,000 frames in
     /// 1000 steps, so every log of a 100-episode dataset is seen).
     pub refresh: usize,
+    /// Extra weight of the pixels of the attention's classes in the reconstruction
+    /// loss: a pixel weighs `1 + object_weight * (w_ped Z_ped + w_cross Z_cross + w_veh
+    /// Z_veh)` (METHOD.md section 6 weights, the frame's map); 0 for a plain mean.
+    pub object_weight: f64,
     /// A metrics line every this many steps.
     pub log_every: u64,
     /// ENC_DIR.
@@ -61,6 +65,7 @@ impl Default for PretrainOptions {
             seed: 0,
             buffer: 1024,
             refresh: 32,
+            object_weight: 0.0,
             log_every: 50,
             out: PathBuf::from("encoder"),
         }
@@ -83,9 +88,20 @@ pub struct PretrainSummary {
 }
 
 enum Msg {
-    Frame(Arc<[f32]>),
+    Frame(Sample),
     PassEnd(u64),
     Failed(FitError),
+}
+
+/// A frame and its map.
+type Sample = (Arc<[f32]>, Arc<[u8]>);
+
+/// Per-pixel loss weights of one frame (`side * side`) from its `size * size` map.
+fn pixel_weights(map: &[u8], size: usize, side: usize, weight: &[f32; 256], out: &mut Vec<f32>) {
+    for y in 0..side {
+        let row = &map[(y * size / side) * size..][..size];
+        out.extend((0..side).map(|x| 1.0 + weight[row[x * size / side] as usize]));
+    }
 }
 
 /// Reads the logs again and again into `tx` until the receiver hangs up.
@@ -112,7 +128,10 @@ fn reader(logs: Vec<PathBuf>, options: DatasetOptions) -> (Receiver<Msg>, Arc<At
                     };
                     let result = reader.read_log(BufReader::new(file), &name, &mut |t| {
                         if !stopped.load(Ordering::Relaxed) {
-                            if tx.send(Msg::Frame(t.obs.image.clone())).is_err() {
+                            if tx
+                                .send(Msg::Frame((t.obs.image.clone(), t.obs.map.clone())))
+                                .is_err()
+                            {
                                 stopped.store(true, Ordering::Relaxed);
                             }
                             sent += 1;
@@ -151,6 +170,12 @@ pub fn pretrain(
             "--steps, --batch-size: expected at least 1, and a buffer of at least a batch".into(),
         ));
     }
+    if !(options.object_weight >= 0.0 && options.object_weight.is_finite()) {
+        return Err(FitError::Usage(format!(
+            "--object-weight: expected a finite weight of at least 0, found {}",
+            options.object_weight
+        )));
+    }
     if c.input != dataset.config.model.input_size as usize {
         return Err(FitError::Usage(format!(
             "encoder input {} differs from model.input_size {}",
@@ -173,7 +198,7 @@ pub fn pretrain(
             Err(_) => Err(FitError::Io("the frame reader stopped".into())),
         }
     };
-    let mut buffer: Vec<Arc<[f32]>> = Vec::with_capacity(options.buffer);
+    let mut buffer: Vec<Sample> = Vec::with_capacity(options.buffer);
     let mut frames_read = 0u64;
     let mut whole = false;
     while buffer.len() < options.buffer {
@@ -219,6 +244,18 @@ pub fn pretrain(
     let (mut sum, mut since) = (0.0, 0u64);
     let (mut first_loss, mut last_loss) = (None, 0.0);
     let fresh = options.refresh.max(1);
+    let map_size = dataset.config.classes.map_size as usize;
+    let mut class_weight = [0f32; 256];
+    let (classes, w) = (&dataset.config.classes, &dataset.config.attention);
+    for (ids, wk) in [
+        (&classes.pedestrian, w.w_ped),
+        (&classes.crossing, w.w_cross),
+        (&classes.vehicle, w.w_veh),
+    ] {
+        for &id in ids {
+            class_weight[id as usize] += (options.object_weight * wk) as f32;
+        }
+    }
     for step in 1..=options.steps {
         if let Some(rx) = &source {
             for _ in 0..fresh {
@@ -233,11 +270,20 @@ pub fn pretrain(
                 }
             }
         }
-        let picks: Vec<&[f32]> = (0..options.batch_size)
-            .map(|_| &buffer[rng.below(buffer.len())][..])
+        let picks: Vec<&Sample> = (0..options.batch_size)
+            .map(|_| &buffer[rng.below(buffer.len())])
             .collect();
-        let x = encoder::frames(&picks, c.input, &ad);
-        let loss = model.loss(x, c.grid);
+        let images: Vec<&[f32]> = picks.iter().map(|p| &p.0[..]).collect();
+        let x = encoder::frames(&images, c.input, &ad);
+        let weights = (options.object_weight > 0.0).then(|| {
+            let mut w = Vec::with_capacity(picks.len() * c.input * c.input);
+            for p in &picks {
+                pixel_weights(&p.1, map_size, c.input, &class_weight, &mut w);
+            }
+            let w: Vec<&[f32]> = w.chunks_exact(c.input * c.input).collect();
+            encoder::frames(&w, c.input, &ad)
+        });
+        let loss = model.loss(x, c.grid, weights);
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = opt.step(options.learning_rate, model, grads);
         sum += scalar(loss.detach().without_autodiff());
@@ -282,6 +328,7 @@ pub fn pretrain(
             "batch_size": options.batch_size,
             "learning_rate": options.learning_rate,
             "seed": options.seed,
+            "object_weight": options.object_weight,
             "frames_read": frames_read,
             "last_loss": last_loss,
         }),
@@ -294,4 +341,28 @@ pub fn pretrain(
 /// True when `dir` holds a finished encoder.
 pub fn exists(dir: &Path) -> bool {
     dir.join("config.toml").exists() && dir.join("encoder.safetensors").exists()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pixel_weights_follow_the_map_at_the_frames_size() {
+        // A 4x4 map read for a 2x2 frame: each frame pixel takes the map's top-left
+        // pixel of its 2x2 block.
+        let mut weight = [0f32; 256];
+        weight[12] = 20.0;
+        weight[27] = 15.0;
+        #[rustfmt::skip]
+        let map = [
+            12, 0, 27, 27,
+            0,  0, 27, 27,
+            0, 12,  0,  0,
+            0,  0,  0, 12,
+        ];
+        let mut out = Vec::new();
+        pixel_weights(&map, 4, 2, &weight, &mut out);
+        assert_eq!(out, vec![21.0, 16.0, 1.0, 1.0]);
+    }
 }

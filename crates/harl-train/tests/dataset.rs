@@ -171,3 +171,56 @@ fn a_log_without_labels_is_refused_naming_the_channel() {
     );
     assert_eq!(e.exit_code(), 3);
 }
+
+#[test]
+fn labels_written_long_after_their_frames_lose_nothing() {
+    // A busy labeller's copy-through runs ahead of its labels. The extreme: the same
+    // log with every label moved behind every other message (here some 40 s of log time
+    // behind its frame).
+    let dir = scratch("lag");
+    let (_, log) = labelled(&dir, 2, PolicyKind::Rule);
+    let bytes = std::fs::read(&log).expect("read");
+    let lagged = dir.join("lagged.mcap");
+    {
+        let file = std::io::BufWriter::new(std::fs::File::create(&lagged).expect("create"));
+        let mut w = mcap::Writer::new(file).expect("writer");
+        let messages: Vec<mcap::Message<'_>> = mcap::MessageStream::new(&bytes)
+            .expect("mcap")
+            .map(|m| m.expect("message"))
+            .collect();
+        let (labels, rest): (Vec<_>, Vec<_>) = messages
+            .into_iter()
+            .partition(|m| m.channel.topic == "/harl/reward");
+        let span = labels.last().expect("labels").log_time - labels[0].log_time;
+        assert!(span > 30_000_000_000, "a log of {span} ns");
+        for m in rest.iter().chain(&labels) {
+            w.write(m).expect("write");
+        }
+        w.finish().expect("finish");
+    }
+    let (a, ra) = read(&[&log], &DatasetOptions::default());
+    let (b, mut rb) = read(&[&lagged], &DatasetOptions::default());
+    // The rewrite carries messages only, not the simulator's metadata record.
+    rb.sim_seeds.clone_from(&ra.sim_seeds);
+    assert_eq!(ra, rb);
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() > 300, "{} transitions", a.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(
+            (
+                x.obs.log_time,
+                x.next.log_time,
+                x.action,
+                x.reward,
+                x.terminal
+            ),
+            (
+                y.obs.log_time,
+                y.next.log_time,
+                y.action,
+                y.reward,
+                y.terminal
+            )
+        );
+    }
+}

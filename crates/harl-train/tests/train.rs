@@ -13,9 +13,9 @@ use harl::segment::preprocess::{Grey, normalised_input};
 use harl::sim::policy;
 use harl::sim::{Occlusion, PolicyKind, RunOptions, ScenarioOptions, Sim, Traffic};
 use harl_train::algo::AlgoKind;
-use harl_train::dataset::DatasetOptions;
+use harl_train::dataset::{DatasetOptions, DatasetReader};
 use harl_train::encoder::EncoderConfig;
-use harl_train::eval::Policy;
+use harl_train::eval::{self, Policy, Setting};
 use harl_train::features::{self, Featurizer, Frame};
 use harl_train::fit::{self, FitError, FitOptions, Prepared};
 use harl_train::pretrain::{self, PretrainOptions};
@@ -59,11 +59,6 @@ fn fixture() -> &'static Fixture {
             steps: 60,
             batch_size: 8,
             buffer: 256,
-            // Few fresh frames per step: the encoder trains on the first episodes'
-            // frames over and over. With 32 (the default) the braking test below fails
-            // (mean action 0.22 for the pedestrian, 0.47 on a clear road): the policy's
-            // reading of pedestrians through this small encoder is still weak (issue 10).
-            refresh: 4,
             log_every: 10,
             out: encoder.clone(),
             ..PretrainOptions::default()
@@ -154,6 +149,91 @@ fn features_are_cached_once_and_keyed_by_attention() {
     plain.set.read_row(0, &mut y).expect("row");
     assert_ne!(x[..d - 1], y[..d - 1]);
     assert_eq!(x[d - 1], y[d - 1]);
+}
+
+#[test]
+fn tract_runs_the_frozen_encoder_as_burn_does() {
+    let f = fixture();
+    let dataset = DatasetOptions::default();
+    let mut obs = Vec::new();
+    let mut reader = DatasetReader::new(&dataset);
+    let file = std::fs::File::open(&f.log).expect("log");
+    let mut n = 0;
+    reader
+        .read_log(std::io::BufReader::new(file), "log", &mut |t| {
+            n += 1;
+            if n % 25 == 0 {
+                obs.push(t.obs);
+            }
+        })
+        .expect("read");
+    assert!(obs.len() >= 20, "{} frames", obs.len());
+    let frames: Vec<Frame<'_>> = obs.iter().map(Frame::from).collect();
+    let mut rows = Vec::new();
+    for attention in [true, false] {
+        let fz = Featurizer::load(&f.encoder, attention, dataset.config.clone()).expect("encoder");
+        let tract = fz.rows(&frames).expect("tract");
+        let burn = fz.rows_burn(&frames);
+        assert_eq!(tract.len(), frames.len() * fz.dim());
+        assert_eq!(tract.len(), burn.len());
+        let worst = tract
+            .iter()
+            .zip(&burn)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let largest = burn.iter().fold(0f32, |m, v| m.max(v.abs()));
+        assert!(
+            worst <= 1e-4 * largest.max(1.0),
+            "attention {attention}: tract and burn differ by {worst} (values up to {largest})"
+        );
+        rows.push(tract);
+    }
+    // The gain reaches the rows: the boosted and the plain cube differ.
+    let moved = rows[0].iter().zip(&rows[1]).filter(|(a, b)| a != b).count();
+    assert!(
+        moved > rows[0].len() / 100,
+        "{moved} of {} floats moved",
+        rows[0].len()
+    );
+}
+
+#[test]
+fn the_collision_test_sees_the_frames_the_logs_hold() {
+    // The first frame of the fixture's first episode, read back from the labelled log,
+    // against the same frame as the collision test builds it from `Sim::start`.
+    let f = fixture();
+    let dataset = DatasetOptions::default();
+    let mut first = None;
+    let file = std::fs::File::open(&f.log).expect("log");
+    DatasetReader::new(&dataset)
+        .read_log(std::io::BufReader::new(file), "log", &mut |t| {
+            first.get_or_insert(t.obs);
+        })
+        .expect("read");
+    let logged = first.expect("a transition");
+    let options = ScenarioOptions {
+        traffic: Traffic::Medium,
+        occlusion: Occlusion::Partial,
+    };
+    let (_, obs) = Sim::start(options, SEED, 0);
+    let grey = Grey {
+        width: 224,
+        height: 224,
+        data: obs.image.clone(),
+    };
+    let image = normalised_input(&grey, 224, &dataset.config.model);
+    assert!(logged.image[..] == image[..], "the grey input differs");
+    assert!(logged.map[..] == obs.semantic[..], "the map differs");
+    let fz = Featurizer::load(&f.encoder, true, dataset.config.clone()).expect("encoder");
+    let live = Frame {
+        image: &image,
+        map: &obs.semantic,
+        speed_mps: logged.speed_mps,
+    };
+    assert_eq!(
+        fz.rows(&[Frame::from(&logged)]).expect("rows"),
+        fz.rows(&[live]).expect("rows")
+    );
 }
 
 #[test]
@@ -264,7 +344,7 @@ fn probe(policy: &Policy) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
                 map: &obs.semantic,
                 speed_mps: speed,
             };
-            let action = policy.act(&[frame])[0];
+            let action = policy.act(&[frame]).expect("act")[0];
             let ego_front = sim.world().ego.front_x;
             let on_road_ahead = obs.actors.iter().any(|a| {
                 a.scripted
@@ -332,6 +412,23 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
             mean(&go)
         );
     }
+    // The collision test's result does not depend on how many episodes run side by
+    // side (the last lanes to finish once stepped on another lane's action).
+    let policy = Policy::load(&trained, harl.clone()).expect("policy");
+    let setting = Setting {
+        traffic: Traffic::Low,
+        occlusion: Occlusion::Partial,
+    };
+    let run = |lanes| {
+        eval::run_setting_in_lanes(&policy, &harl, setting, 9, 5_000_011, lanes, &mut || {})
+            .expect("collision test")
+    };
+    let (side_by_side, alone) = (run(8), run(1));
+    assert_eq!(side_by_side, alone);
+    assert_eq!(
+        ((side_by_side.success + side_by_side.collision + side_by_side.timeout) * 9.0).round(),
+        9.0
+    );
 }
 
 fn harl_train(args: &[&str]) -> (i32, String) {

@@ -56,6 +56,10 @@ enum Command {
         /// Channels of the stem and the blocks (ResNet18: 64).
         #[arg(long, default_value_t = EncoderConfig::default().width)]
         width: usize,
+        /// Extra loss weight of pedestrian, crossing and vehicle pixels (times the
+        /// attention weights; 0: every pixel alike).
+        #[arg(long, default_value_t = PretrainOptions::default().object_weight)]
+        object_weight: f64,
         /// Seed of the initialisation and the sampling.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -285,7 +289,8 @@ fn eval_cmd(
     let cells = settings
         .iter()
         .map(|&s| eval::run_setting(&policy, &harl, s, episodes, seed, &mut || bar.inc(1)))
-        .collect();
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| (format!("{}: {e}", dir.display()), 1))?;
     bar.finish_and_clear();
     let report = Report {
         policy: dir.display().to_string(),
@@ -369,6 +374,7 @@ fn main() {
             steps,
             batch_size,
             width,
+            object_weight,
             seed,
             gap_s,
         } => {
@@ -380,6 +386,7 @@ fn main() {
                 steps,
                 batch_size,
                 seed,
+                object_weight,
                 out,
                 ..PretrainOptions::default()
             };
