@@ -1,7 +1,8 @@
 //! `harl bench`: ground-truth labelling throughput (frames/s) and peak memory on
 //! generated logs of two lengths, each run in its own `harl label` process, side by side
 //! with the Python peer (`tools/peer_label.py`: the public `mcap` reader with numpy and
-//! scipy applying the same rules) on the same files in the same run.
+//! scipy applying the same rules) on the same files in the same run, and the same scene
+//! as a ROS 2 recording (CDR) labelled with the ros2 preset.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -122,9 +123,24 @@ fn run_label(
 }
 
 fn measure_harl(log: &Path, out: &Path, sidecar: bool, runs: u32) -> Result<Measure, Error> {
+    measure_harl_with(log, out, sidecar, None, runs)
+}
+
+/// [`measure_harl`] with a configuration file.
+fn measure_harl_with(
+    log: &Path,
+    out: &Path,
+    sidecar: bool,
+    config: Option<&Path>,
+    runs: u32,
+) -> Result<Measure, Error> {
     let mut extra: Vec<&std::ffi::OsStr> = vec!["--threads".as_ref(), "1".as_ref()];
     if sidecar {
         extra.push("--sidecar".as_ref());
+    }
+    if let Some(config) = config {
+        extra.push("--config".as_ref());
+        extra.push(config.as_os_str());
     }
     let mut best = Measure::default();
     for _ in 0..runs {
@@ -474,8 +490,18 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
             args.peer.display()
         );
     }
+    // The same scene as a ROS 2 recording, labelled with the ros2 preset.
+    let ros2_config = args.dir.join("ros2.toml");
+    std::fs::write(
+        &ros2_config,
+        Config::preset(crate::config::Preset::Ros2).to_toml(),
+    )
+    .map_err(|e| Error::Write {
+        file: ros2_config.display().to_string(),
+        message: e.to_string(),
+    })?;
     println!(
-        "{:>8}  {:>11}  {:>10}  {:>13}  {:>10}  {:>11}  {:>9}  {:>8}",
+        "{:>8}  {:>11}  {:>10}  {:>13}  {:>10}  {:>11}  {:>9}  {:>8}  {:>9}  {:>8}",
         "frames",
         "harl fps",
         "harl MiB",
@@ -483,7 +509,9 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
         "sidecar MiB",
         "peer fps",
         "peer MiB",
-        "speedup"
+        "speedup",
+        "ros2 fps",
+        "ros2/pb"
     );
     for frames in [args.frames, args.frames * args.scale] {
         let log = args.dir.join(format!("synth-{frames}.mcap"));
@@ -491,12 +519,24 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
             eprintln!("harl bench: generating {}", log.display());
             crate::synth::write_file(&log, frames, 1, true)?;
         }
+        let ros2_log = args.dir.join(format!("synth-{frames}.ros2.mcap"));
+        if !ros2_log.exists() {
+            eprintln!("harl bench: generating {}", ros2_log.display());
+            crate::synth::write_file_as(&ros2_log, frames, 1, true, crate::synth::Format::Ros2)?;
+        }
         let out = args.dir.join(format!("synth-{frames}.labelled.mcap"));
         let full = measure_harl(&log, &out, false, args.runs)?;
         let side = measure_harl(
             &log,
             &args.dir.join(format!("synth-{frames}.sidecar.mcap")),
             true,
+            args.runs,
+        )?;
+        let ros2 = measure_harl_with(
+            &ros2_log,
+            &args.dir.join(format!("synth-{frames}.ros2.labelled.mcap")),
+            false,
+            Some(&ros2_config),
             args.runs,
         )?;
         let p = if peer { measure_peer(args, &log) } else { None };
@@ -509,8 +549,17 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
             None => ("-".into(), "-".into(), "-".into()),
         };
         println!(
-            "{:>8}  {:>11.0}  {:>10.1}  {:>13.0}  {:>10.1}  {:>11}  {:>9}  {:>8}",
-            full.frames, full.fps, full.rss_mib, side.fps, side.rss_mib, pf, pm, speedup
+            "{:>8}  {:>11.0}  {:>10.1}  {:>13.0}  {:>10.1}  {:>11}  {:>9}  {:>8}  {:>9.0}  {:>7.2}x",
+            full.frames,
+            full.fps,
+            full.rss_mib,
+            side.fps,
+            side.rss_mib,
+            pf,
+            pm,
+            speedup,
+            ros2.fps,
+            ros2.fps / full.fps
         );
     }
     Ok(())

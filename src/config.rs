@@ -412,6 +412,9 @@ pub struct Output {
     pub compression_level: u32,
     /// Target uncompressed chunk size in bytes.
     pub chunk_size: u64,
+    /// The label channel's encoding: `protobuf` (harl.v1.RewardLabel) or `cdr` (the
+    /// ROS 2 message harl_msgs/msg/RewardLabel).
+    pub label_encoding: crate::label_codec::LabelEncoding,
 }
 
 impl Default for Output {
@@ -420,6 +423,7 @@ impl Default for Output {
             compression: Compression::Zstd,
             compression_level: 3,
             chunk_size: 1024 * 1024,
+            label_encoding: crate::label_codec::LabelEncoding::Protobuf,
         }
     }
 }
@@ -448,7 +452,37 @@ fn non_negative(key: &'static str, v: f64) -> Result<(), ConfigError> {
     }
 }
 
+/// A starting configuration for `harl config --preset`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Preset {
+    /// The paper's method with harl's default topics (the default configuration).
+    Paper,
+    /// The usual ROS 2 topics and message fields (sensor_msgs Image and CameraInfo,
+    /// nav_msgs Odometry, sensor_msgs Imu, std_msgs Float64 and Bool), labels as a ROS 2
+    /// message.
+    Ros2,
+}
+
 impl Config {
+    /// The configuration a preset starts from.
+    pub fn preset(preset: Preset) -> Self {
+        let mut c = Self::default();
+        if preset == Preset::Ros2 {
+            c.topics.camera = "/camera/image_raw".into();
+            c.topics.semantic = "/camera/semantic".into();
+            c.topics.calibration = "/camera/camera_info".into();
+            c.topics.speed = "/odom".into();
+            c.topics.acceleration = "/imu/data".into();
+            c.fields.speed = "twist.twist.linear.x".into();
+            c.fields.acceleration = "linear_acceleration.x".into();
+            c.fields.action = "data".into();
+            c.fields.collision = "data".into();
+            c.fields.distance = "data".into();
+            c.output.label_encoding = crate::label_codec::LabelEncoding::Cdr;
+        }
+        c
+    }
+
     /// Parses a TOML document (`source` names it in errors) and validates it.
     pub fn from_toml(text: &str, source: &str) -> Result<Self, ConfigError> {
         let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {

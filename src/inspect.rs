@@ -3,13 +3,12 @@
 
 use std::collections::BTreeMap;
 
-use prost::Message as _;
 use serde::Serialize;
 
 use crate::error::Error;
 use crate::files::open_input;
+use crate::label_codec;
 use crate::mcap_io::{Item, RecordReader};
-use crate::proto::harl::v1::RewardLabel;
 
 /// One channel of a log.
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -121,7 +120,7 @@ pub fn inspect_with_topic(path: &str, reward_topic: &str) -> Result<LogInfo, Err
                 ..
             } => {
                 if topic == reward_topic {
-                    label_channel = Some(id);
+                    label_channel = Some((id, message_encoding.clone()));
                 }
                 channels.entry(id).or_insert_with(|| ChannelInfo {
                     id,
@@ -143,15 +142,20 @@ pub fn inspect_with_topic(path: &str, reward_topic: &str) -> Result<LogInfo, Err
                     c.first_ns = Some(c.first_ns.map_or(t, |s| s.min(t)));
                     c.last_ns = Some(c.last_ns.map_or(t, |e| e.max(t)));
                 }
-                if Some(header.channel_id) == label_channel {
-                    let label = RewardLabel::decode(data.as_ref()).map_err(|e| Error::Decode {
-                        file: path.to_string(),
-                        source: crate::decode::DecodeError {
-                            topic: reward_topic.to_string(),
-                            at: format!(" message at log_time {t} ns"),
-                            expected: "a harl.v1.RewardLabel".into(),
-                            found: e.to_string(),
-                        },
+                if let Some((_, encoding)) = label_channel
+                    .as_ref()
+                    .filter(|(id, _)| *id == header.channel_id)
+                {
+                    let label = label_codec::decode(encoding, data.as_ref()).map_err(|e| {
+                        Error::Decode {
+                            file: path.to_string(),
+                            source: crate::decode::DecodeError {
+                                topic: reward_topic.to_string(),
+                                at: format!(" message at log_time {t} ns"),
+                                expected: "a reward label".into(),
+                                found: e,
+                            },
+                        }
                     })?;
                     rewards.push(label.reward);
                     unsafe_frames += u64::from(label.r#unsafe);

@@ -9,12 +9,13 @@
 //! - [`mcap_io`]: the streaming [`mcap_io::RecordReader`] and the copy-through
 //!   [`mcap_io::LogWriter`];
 //! - [`decode`]: images, semantic maps and scalars by field path, from the schemas the log
-//!   embeds;
+//!   embeds (protobuf, JSON, ROS 2 CDR);
 //! - [`align`]: the [`align::Aligner`] matching every channel to camera frames by log_time;
 //! - [`segment`]: where maps come from: the log's own, or the UNet through an
 //!   inference [`segment::engine::Engine`] (tract, or onnxruntime);
 //! - [`risk`]: the [`risk::RiskTracker`] deciding c_t;
 //! - [`distance`] and [`reward`]: pure functions of METHOD.md sections 4 and 5;
+//! - [`label_codec`]: the label channel as protobuf or as a ROS 2 message (CDR);
 //! - [`pipeline`]: the tokio stages joined by bounded channels, over byte streams;
 //! - [`files`]: paths, `-`, and atomic output files;
 //! - [`import`]: datasets on disk (A2D2) to logs `harl label` takes;
@@ -34,12 +35,14 @@ pub mod error;
 pub mod files;
 pub mod import;
 pub mod inspect;
+pub mod label_codec;
 pub mod map;
 pub mod mcap_io;
 pub mod pipeline;
 pub mod proto;
 pub mod reward;
 pub mod risk;
+pub mod ros2_types;
 pub mod segment;
 pub mod sim;
 pub mod synth;

@@ -571,7 +571,7 @@ fn risk_stage(
             report.reward_sum += terms.total;
             if !to_write.push(ToWrite::Label {
                 log_time: t,
-                bytes: label.encode_to_vec(),
+                bytes: config.output.label_encoding.encode(&label),
             }) {
                 return report;
             }
@@ -726,21 +726,26 @@ where
     metadata.insert("semantic_source".to_string(), semantic_source);
     metadata.extend(extra_metadata);
 
-    let mut specs = vec![(
-        OutputChannel::Reward,
+    let mut specs = vec![(OutputChannel::Reward, {
+        let enc = config.output.label_encoding;
+        let (schema_name, schema_encoding, schema) = enc.schema();
         ChannelSpec {
             topic: config.topics.reward.clone(),
-            schema_name: "harl.v1.RewardLabel",
-            schema: crate::proto::REWARD_LABEL_FDS,
-        },
-    )];
+            schema_name,
+            schema_encoding,
+            schema,
+            message_encoding: enc.message_encoding(),
+        }
+    })];
     if write_semantic {
         specs.push((
             OutputChannel::Semantic,
             ChannelSpec {
                 topic: config.topics.semantic_out.clone(),
                 schema_name: "foxglove.RawImage",
+                schema_encoding: "protobuf",
                 schema: crate::proto::RAW_IMAGE_FDS,
+                message_encoding: "protobuf",
             },
         ));
     }

@@ -1,7 +1,8 @@
 //! Synthetic logs with INTERFACE.md's default topics, for trying harl and for the
 //! benchmark: 10 Hz png camera frames with mono8 ground-truth maps of a road scene
 //! (sidewalks, a zebra crossing, a parked van, a pedestrian walking out), 50 Hz speed and
-//! 100 Hz acceleration as JSON, 10 Hz actions, and one calibration. Deterministic for a
+//! 100 Hz acceleration as JSON, 10 Hz actions, and one calibration (or the same as a ROS 2
+//! recording, [`Format::Ros2`]). Deterministic for a
 //! seed. The scenario simulator (`harl simulate`) renders real geometry; this only has to
 //! look like a log.
 
@@ -86,6 +87,18 @@ fn png(pixels: &[u8]) -> Result<Vec<u8>, Error> {
 
 use image::ImageEncoder as _;
 
+/// How a synthetic log's messages are encoded.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Format {
+    /// INTERFACE.md's default topics: foxglove protobuf images, JSON scalars.
+    #[default]
+    Foxglove,
+    /// A ROS 2 recording with the ros2 preset's topics (`harl config --preset ros2`):
+    /// sensor_msgs CompressedImage, Image, CameraInfo and Imu, nav_msgs Odometry,
+    /// std_msgs Float64, all CDR with their `ros2msg` definitions.
+    Ros2,
+}
+
 /// Writes a synthetic log of `frames` camera frames to `out`.
 pub fn write_log<W: Write + Seek>(out: W, frames: u64, seed: u64) -> Result<W, Error> {
     write_log_with(out, frames, seed, true)
@@ -99,66 +112,93 @@ pub fn write_log_with<W: Write + Seek>(
     seed: u64,
     semantic: bool,
 ) -> Result<W, Error> {
+    write_log_as(out, frames, seed, semantic, Format::Foxglove)
+}
+
+/// The log's channels, by role.
+struct Channels {
+    camera: u16,
+    semantic: Option<u16>,
+    calibration: u16,
+    speed: u16,
+    imu: u16,
+    control: u16,
+}
+
+fn channels<W: Write + Seek>(
+    w: &mut mcap::Writer<W>,
+    semantic: bool,
+    format: Format,
+) -> Result<Channels, mcap::McapError> {
+    let meta = Default::default();
+    if format == Format::Ros2 {
+        use crate::ros2_types as ros2;
+        let mut add = |ty: &ros2::MsgType, topic: &str| {
+            let schema = w.add_schema(ty.name, "ros2msg", ty.schema().as_bytes())?;
+            w.add_channel(schema, topic, "cdr", &meta)
+        };
+        return Ok(Channels {
+            camera: add(&ros2::COMPRESSED_IMAGE, "/camera/image_raw")?,
+            semantic: if semantic {
+                Some(add(&ros2::IMAGE, "/camera/semantic")?)
+            } else {
+                None
+            },
+            calibration: add(&ros2::CAMERA_INFO, "/camera/camera_info")?,
+            speed: add(&ros2::ODOMETRY, "/odom")?,
+            imu: add(&ros2::IMU, "/imu/data")?,
+            control: add(&ros2::FLOAT64, "/vehicle/control")?,
+        });
+    }
+    let image_schema = w.add_schema(
+        "foxglove.CompressedImage",
+        "protobuf",
+        proto::COMPRESSED_IMAGE_FDS,
+    )?;
+    let raw_schema = w.add_schema("foxglove.RawImage", "protobuf", proto::RAW_IMAGE_FDS)?;
+    let calib_schema = w.add_schema(
+        "foxglove.CameraCalibration",
+        "protobuf",
+        proto::CAMERA_CALIBRATION_FDS,
+    )?;
+    let json_schema = |field: &str| {
+        format!(r#"{{"type":"object","properties":{{"{field}":{{"type":"number"}}}}}}"#)
+            .into_bytes()
+    };
+    let speed_schema = w.add_schema("Speed", "jsonschema", &json_schema("speed_mps"))?;
+    let imu_schema = br#"{"type":"object","properties":{"linear_acceleration":{"type":"object","properties":{"x":{"type":"number"}}}}}"#;
+    let imu_schema = w.add_schema("Imu", "jsonschema", imu_schema)?;
+    let control_schema = w.add_schema("Control", "jsonschema", &json_schema("action"))?;
+    Ok(Channels {
+        camera: w.add_channel(image_schema, "/camera/image", "protobuf", &meta)?,
+        semantic: if semantic {
+            Some(w.add_channel(raw_schema, "/camera/semantic", "protobuf", &meta)?)
+        } else {
+            None
+        },
+        calibration: w.add_channel(calib_schema, "/camera/calibration", "protobuf", &meta)?,
+        speed: w.add_channel(speed_schema, "/vehicle/speed", "json", &meta)?,
+        imu: w.add_channel(imu_schema, "/imu", "json", &meta)?,
+        control: w.add_channel(control_schema, "/vehicle/control", "json", &meta)?,
+    })
+}
+
+/// Like [`write_log_with`], in `format`: the same scene, times and values.
+pub fn write_log_as<W: Write + Seek>(
+    out: W,
+    frames: u64,
+    seed: u64,
+    semantic: bool,
+    format: Format,
+) -> Result<W, Error> {
+    use crate::ros2_types as ros2;
     let fail = |e: mcap::McapError| Error::Write {
         file: "synthetic log".into(),
         message: e.to_string(),
     };
     let mut w = mcap::WriteOptions::new().create(out).map_err(fail)?;
-    let meta = Default::default();
-    let image_schema = w
-        .add_schema(
-            "foxglove.CompressedImage",
-            "protobuf",
-            proto::COMPRESSED_IMAGE_FDS,
-        )
-        .map_err(fail)?;
-    let raw_schema = w
-        .add_schema("foxglove.RawImage", "protobuf", proto::RAW_IMAGE_FDS)
-        .map_err(fail)?;
-    let calib_schema = w
-        .add_schema(
-            "foxglove.CameraCalibration",
-            "protobuf",
-            proto::CAMERA_CALIBRATION_FDS,
-        )
-        .map_err(fail)?;
-    let json_schema = |field: &str| {
-        format!(r#"{{"type":"object","properties":{{"{field}":{{"type":"number"}}}}}}"#)
-            .into_bytes()
-    };
-    let speed_schema = w
-        .add_schema("Speed", "jsonschema", &json_schema("speed_mps"))
-        .map_err(fail)?;
-    let imu_schema = br#"{"type":"object","properties":{"linear_acceleration":{"type":"object","properties":{"x":{"type":"number"}}}}}"#;
-    let imu_schema = w
-        .add_schema("Imu", "jsonschema", imu_schema)
-        .map_err(fail)?;
-    let control_schema = w
-        .add_schema("Control", "jsonschema", &json_schema("action"))
-        .map_err(fail)?;
-    let camera = w
-        .add_channel(image_schema, "/camera/image", "protobuf", &meta)
-        .map_err(fail)?;
-    let semantic_channel = if semantic {
-        Some(
-            w.add_channel(raw_schema, "/camera/semantic", "protobuf", &meta)
-                .map_err(fail)?,
-        )
-    } else {
-        None
-    };
-    let calibration = w
-        .add_channel(calib_schema, "/camera/calibration", "protobuf", &meta)
-        .map_err(fail)?;
-    let speed = w
-        .add_channel(speed_schema, "/vehicle/speed", "json", &meta)
-        .map_err(fail)?;
-    let imu = w
-        .add_channel(imu_schema, "/imu", "json", &meta)
-        .map_err(fail)?;
-    let control = w
-        .add_channel(control_schema, "/vehicle/control", "json", &meta)
-        .map_err(fail)?;
+    let ch = channels(&mut w, semantic, format).map_err(fail)?;
+    let ros = format == Format::Ros2;
 
     let mut rng = Lcg(seed ^ 0x9e37_79b9_7f4a_7c15);
     let shift = (rng.next() * 1000.0) as usize;
@@ -180,46 +220,70 @@ pub fn write_log_with<W: Write + Seek>(
             data,
         )
     };
-    let calib = proto::pinhole_calibration(
-        START_NS,
-        SIZE as u32,
-        [112.0, 0.0, 112.0, 0.0, 112.0, 112.0, 0.0, 0.0, 1.0],
-    );
-    put(&mut w, calibration, START_NS, &calib.encode_to_vec()).map_err(fail)?;
+    let k = [112.0, 0.0, 112.0, 0.0, 112.0, 112.0, 0.0, 0.0, 1.0];
+    let calib = if ros {
+        ros2::camera_info(START_NS, SIZE as u32, SIZE as u32, k)
+    } else {
+        proto::pinhole_calibration(START_NS, SIZE as u32, k).encode_to_vec()
+    };
+    put(&mut w, ch.calibration, START_NS, &calib).map_err(fail)?;
     let speed_at = |t: f64| 8.0 + 2.0 * (t / 5.0).sin();
     for i in 0..frames {
         let t = START_NS + i * FRAME_NS;
-        let stamp = Some(proto::timestamp(t));
-        let image = foxglove::CompressedImage {
-            timestamp: stamp,
-            frame_id: "camera".into(),
-            data: pngs[(i as usize / 25) % pngs.len()].clone(),
-            format: "png".into(),
+        let png = &pngs[(i as usize / 25) % pngs.len()];
+        let image = if ros {
+            ros2::compressed_image(t, "png", png)
+        } else {
+            foxglove::CompressedImage {
+                timestamp: Some(proto::timestamp(t)),
+                frame_id: "camera".into(),
+                data: png.clone(),
+                format: "png".into(),
+            }
+            .encode_to_vec()
         };
-        put(&mut w, camera, t, &image.encode_to_vec()).map_err(fail)?;
-        let map = proto::mono8_image(t, SIZE as u32, scene(i, shift));
-        if let Some(channel) = semantic_channel {
-            put(&mut w, channel, t, &map.encode_to_vec()).map_err(fail)?;
+        put(&mut w, ch.camera, t, &image).map_err(fail)?;
+        if let Some(channel) = ch.semantic {
+            let map = scene(i, shift);
+            let bytes = if ros {
+                ros2::image(t, SIZE as u32, SIZE as u32, "mono8", SIZE as u32, &map)
+            } else {
+                proto::mono8_image(t, SIZE as u32, map).encode_to_vec()
+            };
+            put(&mut w, channel, t, &bytes).map_err(fail)?;
         }
-        let action = format!(r#"{{"action":{:.3}}}"#, (rng.next() - 0.5) * 0.4);
-        put(&mut w, control, t, action.as_bytes()).map_err(fail)?;
+        // Values rounded as the JSON text rounds them, so both formats carry the same.
+        let round = |x: f64, digits: i32| {
+            let p = 10f64.powi(digits);
+            (x * p).round() / p
+        };
+        let action = round((rng.next() - 0.5) * 0.4, 3);
+        let bytes = if ros {
+            ros2::float64(action)
+        } else {
+            format!(r#"{{"action":{action:.3}}}"#).into_bytes()
+        };
+        put(&mut w, ch.control, t, &bytes).map_err(fail)?;
         for k in 0..5u64 {
             let ts = t + k * FRAME_NS / 5;
-            let v = speed_at(ts as f64 / 1e9 - START_NS as f64 / 1e9);
-            put(
-                &mut w,
-                speed,
-                ts,
-                format!(r#"{{"speed_mps":{v:.4}}}"#).as_bytes(),
-            )
-            .map_err(fail)?;
+            let v = round(speed_at(ts as f64 / 1e9 - START_NS as f64 / 1e9), 4);
+            let bytes = if ros {
+                ros2::odometry(ts, v)
+            } else {
+                format!(r#"{{"speed_mps":{v:.4}}}"#).into_bytes()
+            };
+            put(&mut w, ch.speed, ts, &bytes).map_err(fail)?;
         }
         for k in 0..10u64 {
             let ts = t + k * FRAME_NS / 10;
             let s = ts as f64 / 1e9 - START_NS as f64 / 1e9;
-            let a = 0.4 * (s / 5.0).cos() + (rng.next() - 0.5) * 0.1;
-            let imu_msg = format!(r#"{{"linear_acceleration":{{"x":{a:.4},"y":0.0,"z":9.81}}}}"#);
-            put(&mut w, imu, ts, imu_msg.as_bytes()).map_err(fail)?;
+            let a = round(0.4 * (s / 5.0).cos() + (rng.next() - 0.5) * 0.1, 4);
+            let bytes = if ros {
+                ros2::imu(ts, [a, 0.0, 9.81])
+            } else {
+                format!(r#"{{"linear_acceleration":{{"x":{a:.4},"y":0.0,"z":9.81}}}}"#).into_bytes()
+            };
+            put(&mut w, ch.imu, ts, &bytes).map_err(fail)?;
         }
     }
     w.finish().map_err(fail)?;
@@ -228,8 +292,19 @@ pub fn write_log_with<W: Write + Seek>(
 
 /// Writes a synthetic log to `path` (atomically).
 pub fn write_file(path: &Path, frames: u64, seed: u64, semantic: bool) -> Result<(), Error> {
+    write_file_as(path, frames, seed, semantic, Format::Foxglove)
+}
+
+/// [`write_file`] in `format`.
+pub fn write_file_as(
+    path: &Path,
+    frames: u64,
+    seed: u64,
+    semantic: bool,
+    format: Format,
+) -> Result<(), Error> {
     let (guard, file) = crate::files::AtomicFile::create(path)?;
-    let out = write_log_with(BufWriter::new(file), frames, seed, semantic)?;
+    let out = write_log_as(BufWriter::new(file), frames, seed, semantic, format)?;
     let file = out.into_inner().map_err(|e| Error::Write {
         file: path.display().to_string(),
         message: e.error().to_string(),

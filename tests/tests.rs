@@ -7,6 +7,8 @@
     reason = "paths in tests are UTF-8; a panic is a test failure"
 )]
 
+mod ros2;
+
 mod util {
     use std::path::{Path, PathBuf};
     use std::process::{Command, Output, Stdio};

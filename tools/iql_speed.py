@@ -7,7 +7,9 @@ cache entries of the same logs, encoder and attention setting (frames.f32 and
 transitions.bin, laid out as crates/harl-train/src/cache.rs documents), hands the rows
 to d3rlpy as an MDPDataset and times d3rlpy's IQL (its defaults: 2x256 MLPs, expectile
 0.7, temperature 3.0, Adam 3e-4) for the same number of steps, with torch on 2 threads
-and on 1. Set-up (dataset building, network creation) is outside both timings.
+and on 1. Set-up (dataset building, network creation) is outside both timings. It also
+prints the roofline both sides share: torch's (MKL or OpenBLAS) float32 matrix product
+on 2 threads at the MLP's shapes and at 1024^3, in GFLOP/s.
 
     python3 tools/iql_speed.py --harl-train target/release/harl-train \
         --encoder ENC_DIR --data LOG... [--steps 2000] [--batch-size 256]
@@ -86,6 +88,19 @@ def d3rlpy_steps_per_s(arrays, steps, batch_size, threads):
     return steps / (time.perf_counter() - start)
 
 
+def matmul_gflops(m, k, n, threads, seconds=2.0):
+    import torch
+    torch.set_num_threads(threads)
+    a, b = torch.randn(m, k), torch.randn(k, n)
+    for _ in range(3):
+        a @ b
+    runs, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        a @ b
+        runs += 1
+    return 2.0 * m * k * n * runs / (time.perf_counter() - start) / 1e9
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--harl-train", required=True)
@@ -112,6 +127,12 @@ def main():
     for threads in (2, 1):
         result[f"d3rlpy_{threads}_threads_steps_per_s"] = d3rlpy_steps_per_s(arrays, args.steps, args.batch_size, threads)
     result["ratio_vs_d3rlpy_2_threads"] = ours / result["d3rlpy_2_threads_steps_per_s"]
+    d, b = summary["feature_dim"], args.batch_size
+    result["torch_matmul_gflops_2_threads"] = {
+        f"{b}x{d + 1}x256": matmul_gflops(b, d + 1, 256, 2),
+        f"{b}x256x256": matmul_gflops(b, 256, 256, 2),
+        "1024x1024x1024": matmul_gflops(1024, 1024, 1024, 2),
+    }
     print(json.dumps(result, indent=2))
 
 

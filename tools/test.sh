@@ -2,7 +2,8 @@
 # The project's whole test suite, as CI runs it on a fresh machine:
 #   1. Python packages for the fixture scripts, the peer and the decode check;
 #   2. the harl binary, then the public Python mcap reader decoding harl's output
-#      (full and sidecar) and comparing every label with the Python peer;
+#      (full and sidecar) and comparing every label with the Python peer; the label
+#      channel as a ROS 2 message decoded by mcap-ros2-support and rosbags;
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
 #   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
 #      unit tests and the integration tests on the fixture logs; the trainer's crate.
@@ -22,6 +23,8 @@ for log in crossing variants; do
   python3 tests/python/check_output.py "fixtures/$log.mcap" "$out/$log.mcap"
   "$harl" label "fixtures/$log.mcap" -o "$out/$log.sidecar.mcap" --sidecar --quiet
   python3 tests/python/check_output.py "fixtures/$log.mcap" "$out/$log.sidecar.mcap" --sidecar
+  "$harl" label "fixtures/$log.mcap" -o "$out/$log.cdr.mcap" --label-encoding cdr --quiet
+  python3 tests/python/check_ros2_output.py "$out/$log.mcap" "$out/$log.cdr.mcap"
 done
 
 for log in crossing variants; do

@@ -29,8 +29,12 @@ struct Cli {
 enum Command {
     /// Label every camera frame of a log with a reward.
     Label(LabelArgs),
-    /// Print the full default configuration as TOML.
-    Config,
+    /// Print a full configuration as TOML (the default, or a preset's).
+    Config {
+        /// paper: the default configuration; ros2: the usual ROS 2 topics and fields.
+        #[arg(long, value_enum, default_value = "paper")]
+        preset: harl::config::Preset,
+    },
     /// Show a log's channels, counts and time range (and label statistics).
     Inspect {
         /// The MCAP log, or - for stdin.
@@ -55,6 +59,9 @@ enum Command {
         /// Leave out the semantic channel (a log for `harl label --model`).
         #[arg(long)]
         no_semantic: bool,
+        /// Write a ROS 2 recording (CDR, the topics of `harl config --preset ros2`).
+        #[arg(long)]
+        ros2: bool,
     },
     /// Turn a dataset's recordings into a log `harl label` takes (INTERFACE.md topics).
     Import {
@@ -136,6 +143,11 @@ struct LabelArgs {
     /// Succeed even when no frame could be labelled (by default that exits 3).
     #[arg(long)]
     allow_empty: bool,
+    /// The label channel's encoding (default: the configuration's
+    /// `output.label_encoding`, protobuf): cdr writes the ROS 2 message
+    /// harl_msgs/msg/RewardLabel.
+    #[arg(long, value_enum)]
+    label_encoding: Option<harl::label_codec::LabelEncoding>,
 }
 
 struct Bar(indicatif::ProgressBar);
@@ -193,10 +205,13 @@ fn summary_line(report: &Report, input: &str, seconds: f64) -> String {
 }
 
 fn label(args: LabelArgs) -> Result<(), Error> {
-    let config = match &args.config {
+    let mut config = match &args.config {
         Some(path) => Config::from_file(path)?,
         None => Config::default(),
     };
+    if let Some(encoding) = args.label_encoding {
+        config.output.label_encoding = encoding;
+    }
     if args.threads == Some(0) {
         return Err(Error::Usage("--threads must be at least 1".into()));
     }
@@ -345,8 +360,8 @@ impl From<harl::import::ImportError> for Failure {
 fn run(cli: Cli) -> Result<(), Failure> {
     match cli.command {
         Command::Label(args) => Ok(label(args)?),
-        Command::Config => {
-            print!("{}", Config::default().to_toml());
+        Command::Config { preset } => {
+            print!("{}", Config::preset(preset).to_toml());
             Ok(())
         }
         Command::Inspect { file, json } => {
@@ -364,11 +379,17 @@ fn run(cli: Cli) -> Result<(), Failure> {
             frames,
             seed,
             no_semantic,
-        } => Ok(harl::synth::write_file(
+            ros2,
+        } => Ok(harl::synth::write_file_as(
             &output,
             frames,
             seed,
             !no_semantic,
+            if ros2 {
+                harl::synth::Format::Ros2
+            } else {
+                harl::synth::Format::Foxglove
+            },
         )?),
         Command::Import { dataset } => Ok(import(dataset)?),
         Command::Simulate(args) => Ok(simulate(args)?),

@@ -23,7 +23,7 @@ pub struct SharedBytes {
 
 impl SharedBytes {
     /// The range of `buf` that `part` (a subslice of it) covers.
-    fn of(buf: &Arc<[u8]>, part: &[u8]) -> Self {
+    pub(super) fn of(buf: &Arc<[u8]>, part: &[u8]) -> Self {
         // `part` always lies inside `buf`; the clamps only keep a broken caller from
         // turning into an out-of-bounds slice later.
         let start = (part.as_ptr() as usize)
@@ -256,23 +256,7 @@ impl ImageDecoder {
         match self.layout {
             Layout::Compressed { data: d, format: f } => {
                 let [d, f] = self.fields(topic, log_time, data, [d, f])?;
-                let format = text(f, "format")?.to_ascii_lowercase();
-                let format = match format.trim_start_matches("image/") {
-                    "png" => "png",
-                    "jpeg" | "jpg" => "jpeg",
-                    other => {
-                        return Err(DecodeError::message(
-                            topic,
-                            log_time,
-                            "image format png or jpeg",
-                            format!("`{other}`"),
-                        ));
-                    }
-                };
-                Ok(FrameImage::Compressed {
-                    format: format.to_string(),
-                    data: blob(d)?,
-                })
+                compressed(topic, log_time, &text(f, "format")?, blob(d)?)
             }
             Layout::Raw {
                 width,
@@ -287,57 +271,93 @@ impl ImageDecoder {
                     data,
                     [width, height, encoding, step.unwrap_or(0), d],
                 )?;
-                let int = |v: Option<WireValue<'_>>| {
-                    v.and_then(|v| v.as_u64())
-                        .unwrap_or(0)
-                        .min(u64::from(u32::MAX)) as u32
-                };
-                let (width, height, step) = (int(w), int(h), int(s));
-                let encoding = text(e, "encoding")?;
-                let pixels = blob(d)?;
-                let channels = match encoding.as_str() {
-                    "mono8" | "8UC1" => 1,
-                    "rgb8" | "bgr8" => 3,
-                    other => {
-                        return Err(DecodeError::message(
-                            topic,
-                            log_time,
-                            "encoding mono8, rgb8 or bgr8",
-                            format!("`{other}`"),
-                        ));
-                    }
-                };
-                if width == 0 || height == 0 || width > MAX_SIDE || height > MAX_SIDE {
-                    return Err(DecodeError::message(
-                        topic,
-                        log_time,
-                        format!("an image of 1 to {MAX_SIDE} pixels a side"),
-                        format!("{width}x{height}"),
-                    ));
-                }
-                let row = width * channels;
-                let step = if step == 0 { row } else { step };
-                let needed = u64::from(step) * u64::from(height - 1) + u64::from(row);
-                if step < row || (pixels.len() as u64) < needed {
-                    return Err(DecodeError::message(
-                        topic,
-                        log_time,
-                        format!(
-                            "{needed} bytes for a {width}x{height} {encoding} image with step {step}"
-                        ),
-                        format!("{} bytes", pixels.len()),
-                    ));
-                }
-                Ok(FrameImage::Raw {
-                    width,
-                    height,
-                    encoding,
-                    step,
-                    data: pixels,
-                })
+                let int = |v: Option<WireValue<'_>>| v.and_then(|v| v.as_u64()).unwrap_or(0);
+                raw(
+                    topic,
+                    log_time,
+                    [int(w), int(h), int(s)],
+                    text(e, "encoding")?,
+                    blob(d)?,
+                )
             }
         }
     }
+}
+
+/// A compressed image of `format` (`png`, `jpeg`, `image/png`...; any case).
+pub(super) fn compressed(
+    topic: &str,
+    log_time: u64,
+    format: &str,
+    data: SharedBytes,
+) -> Result<FrameImage, DecodeError> {
+    let format = format.to_ascii_lowercase();
+    let format = match format.trim_start_matches("image/") {
+        "png" => "png",
+        "jpeg" | "jpg" => "jpeg",
+        other => {
+            return Err(DecodeError::message(
+                topic,
+                log_time,
+                "image format png or jpeg",
+                format!("`{other}`"),
+            ));
+        }
+    };
+    Ok(FrameImage::Compressed {
+        format: format.to_string(),
+        data,
+    })
+}
+
+/// An uncompressed image, checked against its header: `[width, height, step]` (step 0:
+/// rows packed).
+pub(super) fn raw(
+    topic: &str,
+    log_time: u64,
+    [width, height, step]: [u64; 3],
+    encoding: String,
+    pixels: SharedBytes,
+) -> Result<FrameImage, DecodeError> {
+    let channels = match encoding.as_str() {
+        "mono8" | "8UC1" => 1,
+        "rgb8" | "bgr8" => 3,
+        other => {
+            return Err(DecodeError::message(
+                topic,
+                log_time,
+                "encoding mono8, rgb8 or bgr8",
+                format!("`{other}`"),
+            ));
+        }
+    };
+    let side = u64::from(MAX_SIDE);
+    if width == 0 || height == 0 || width > side || height > side {
+        return Err(DecodeError::message(
+            topic,
+            log_time,
+            format!("an image of 1 to {MAX_SIDE} pixels a side"),
+            format!("{width}x{height}"),
+        ));
+    }
+    let row = width * channels;
+    let step = if step == 0 { row } else { step };
+    let needed = step.saturating_mul(height - 1).saturating_add(row);
+    if step < row || step > u64::from(u32::MAX) || (pixels.len() as u64) < needed {
+        return Err(DecodeError::message(
+            topic,
+            log_time,
+            format!("{needed} bytes for a {width}x{height} {encoding} image with step {step}"),
+            format!("{} bytes", pixels.len()),
+        ));
+    }
+    Ok(FrameImage::Raw {
+        width: width as u32,
+        height: height as u32,
+        encoding,
+        step: step as u32,
+        data: pixels,
+    })
 }
 
 /// The class-id map of a semantic image, brought to `size` x `size`.

@@ -1,9 +1,12 @@
 //! Outside bytes to typed values. Each input channel gets a [`ChannelDecoder`] built from
 //! its topic's role and the schema the log embeds: `protobuf` messages are decoded
-//! dynamically from their FileDescriptorSet, `json` messages as JSON; scalar inputs are
-//! read by dotted field path, so any schema with such a field works.
+//! dynamically from their FileDescriptorSet, `json` messages as JSON, ROS 2 `cdr`
+//! messages by their `ros2msg` definition text; scalar inputs are read by dotted field
+//! path, so any schema with such a field works.
 
+pub mod cdr;
 pub mod image;
+pub mod ros2;
 pub mod scalar;
 pub mod wire;
 
@@ -140,6 +143,9 @@ enum Kind {
     Image(image::ImageDecoder),
     Calibration(scalar::ProtoFields),
     Scalar(scalar::ScalarDecoder),
+    Ros2Image(ros2::ImageDecoder),
+    Ros2Calibration(ros2::CalibrationDecoder),
+    Ros2Scalar(ros2::ScalarDecoder),
 }
 
 /// Decodes the messages of one channel.
@@ -160,7 +166,20 @@ impl ChannelDecoder {
         schema: Option<&Schema>,
         config: &Config,
     ) -> Result<Self, DecodeError> {
+        let path = role.field(config).unwrap_or_default();
         let kind = match role {
+            _ if message_encoding == "cdr" => {
+                let s = ros2::schema(topic, schema)?;
+                match role {
+                    Role::Camera | Role::Semantic => {
+                        Kind::Ros2Image(ros2::ImageDecoder::new(topic, s)?)
+                    }
+                    Role::Calibration => {
+                        Kind::Ros2Calibration(ros2::CalibrationDecoder::new(topic, s)?)
+                    }
+                    _ => Kind::Ros2Scalar(ros2::ScalarDecoder::new(topic, s, path)?),
+                }
+            }
             Role::Camera | Role::Semantic => {
                 let pool = scalar::protobuf_message(topic, message_encoding, schema, "an image")?;
                 Kind::Image(image::ImageDecoder::new(topic, pool)?)
@@ -170,15 +189,12 @@ impl ChannelDecoder {
                     scalar::protobuf_message(topic, message_encoding, schema, "a calibration")?;
                 Kind::Calibration(scalar::ProtoFields::new(topic, desc, &["K", "height"])?)
             }
-            _ => {
-                let path = role.field(config).unwrap_or_default();
-                Kind::Scalar(scalar::ScalarDecoder::new(
-                    topic,
-                    message_encoding,
-                    schema,
-                    path,
-                )?)
-            }
+            _ => Kind::Scalar(scalar::ScalarDecoder::new(
+                topic,
+                message_encoding,
+                schema,
+                path,
+            )?),
         };
         Ok(Self {
             role,
@@ -191,32 +207,45 @@ impl ChannelDecoder {
     /// Decodes one message logged at `log_time`.
     pub fn decode(&self, log_time: u64, data: &Arc<[u8]>) -> Result<Decoded, DecodeError> {
         match &self.kind {
-            Kind::Image(d) => {
-                let image = d.decode(&self.topic, log_time, data)?;
-                if self.role == Role::Semantic {
-                    image::class_map(&self.topic, log_time, &image, self.map_size).map(Decoded::Map)
-                } else {
-                    Ok(Decoded::Frame(CameraFrame { log_time, image }))
-                }
-            }
+            Kind::Image(d) => self.image(log_time, d.decode(&self.topic, log_time, data)?),
+            Kind::Ros2Image(d) => self.image(log_time, d.decode(&self.topic, log_time, data)?),
             Kind::Calibration(fields) => {
                 let msg = fields.decode(&self.topic, log_time, data)?;
                 let k = scalar::doubles(&msg, &fields.fields[0]);
                 let height = scalar::number(&msg, &fields.fields[1]).unwrap_or(0.0);
-                match k.get(4) {
-                    Some(&fy) if fy > 0.0 && height >= 1.0 => Ok(Decoded::Calibration {
-                        fy,
-                        height: height as u32,
-                    }),
-                    _ => Err(DecodeError::message(
-                        &self.topic,
-                        log_time,
-                        "a calibration with K[4] > 0 and height > 0",
-                        format!("K = {k:?}, height = {height}"),
-                    )),
-                }
+                self.calibration(log_time, &k, height)
+            }
+            Kind::Ros2Calibration(d) => {
+                let (k, height) = d.decode(&self.topic, log_time, data)?;
+                self.calibration(log_time, &k, height)
             }
             Kind::Scalar(d) => d.decode(&self.topic, log_time, data).map(Decoded::Scalar),
+            Kind::Ros2Scalar(d) => d
+                .decode(&self.topic, log_time, data)
+                .and_then(|x| scalar::finite(&self.topic, log_time, x).map(Decoded::Scalar)),
+        }
+    }
+
+    fn image(&self, log_time: u64, image: FrameImage) -> Result<Decoded, DecodeError> {
+        if self.role == Role::Semantic {
+            image::class_map(&self.topic, log_time, &image, self.map_size).map(Decoded::Map)
+        } else {
+            Ok(Decoded::Frame(CameraFrame { log_time, image }))
+        }
+    }
+
+    fn calibration(&self, log_time: u64, k: &[f64], height: f64) -> Result<Decoded, DecodeError> {
+        match k.get(4) {
+            Some(&fy) if fy > 0.0 && height >= 1.0 => Ok(Decoded::Calibration {
+                fy,
+                height: height as u32,
+            }),
+            _ => Err(DecodeError::message(
+                &self.topic,
+                log_time,
+                "a calibration with K[4] > 0 and height > 0",
+                format!("K = {k:?}, height = {height}"),
+            )),
         }
     }
 }

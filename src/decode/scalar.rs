@@ -276,7 +276,7 @@ impl ScalarDecoder {
     }
 }
 
-fn finite(topic: &str, log_time: u64, x: f64) -> Result<f64, DecodeError> {
+pub(super) fn finite(topic: &str, log_time: u64, x: f64) -> Result<f64, DecodeError> {
     if x.is_finite() {
         Ok(x)
     } else {

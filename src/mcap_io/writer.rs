@@ -27,8 +27,12 @@ pub struct ChannelSpec {
     pub topic: String,
     /// Schema name.
     pub schema_name: &'static str,
-    /// Serialized FileDescriptorSet of the schema.
+    /// Schema encoding (`protobuf`: a serialized FileDescriptorSet; `ros2msg`).
+    pub schema_encoding: &'static str,
+    /// The schema's data.
     pub schema: &'static [u8],
+    /// Message encoding (`protobuf`, `cdr`).
+    pub message_encoding: &'static str,
 }
 
 /// Writes the output log.
@@ -180,12 +184,17 @@ impl<W: Write + Seek> LogWriter<W> {
         self.schema_ids.insert(schema_id);
         self.channel_ids.insert(channel_id);
         let writer = self.open("")?;
-        writer.add_schema_with_id(schema_id, spec.schema_name, "protobuf", spec.schema)?;
+        writer.add_schema_with_id(
+            schema_id,
+            spec.schema_name,
+            spec.schema_encoding,
+            spec.schema,
+        )?;
         writer.add_channel_with_id(
             channel_id,
             schema_id,
             &spec.topic,
-            "protobuf",
+            spec.message_encoding,
             &BTreeMap::new(),
         )?;
         self.channels.insert(which, channel_id);

@@ -186,7 +186,8 @@ struct Pending {
 
 enum ChannelKind {
     Decoder(ChannelDecoder),
-    Reward,
+    /// The label channel, by its message encoding (`protobuf` or `cdr`).
+    Reward(String),
     Episode,
 }
 
@@ -286,7 +287,7 @@ impl<'a> DatasetReader<'a> {
                 } => {
                     let kind = if topic == topics.reward {
                         seen.2 = true;
-                        Some(ChannelKind::Reward)
+                        Some(ChannelKind::Reward(message_encoding.clone()))
                     } else if topic == "/sim/episode" {
                         Some(ChannelKind::Episode)
                     } else {
@@ -330,10 +331,10 @@ impl<'a> DatasetReader<'a> {
                     let slot = pending.entry(t).or_default();
                     let mut labelled = false;
                     match kind {
-                        ChannelKind::Reward => {
-                            let label = RewardLabel::decode(&data[..]).map_err(|e| {
+                        ChannelKind::Reward(encoding) => {
+                            let label = harl::label_codec::decode(encoding, &data[..]).map_err(|e| {
                                 decode_error(format!(
-                                    "{} message at log_time {t} ns: expected harl.v1.RewardLabel, found {e}",
+                                    "{} message at log_time {t} ns: expected a reward label, found {e}",
                                     topics.reward
                                 ))
                             })?;

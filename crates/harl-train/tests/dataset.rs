@@ -101,6 +101,28 @@ fn every_labelled_frame_becomes_a_transition_and_episodes_end_where_the_simulato
     }
 }
 
+#[test]
+fn labels_written_as_ros2_messages_give_the_same_transitions() {
+    let dir = scratch("cdr");
+    let (_, protobuf) = labelled(&dir, 2, PolicyKind::Mixed);
+    let cdr = dir.join("cdr.mcap");
+    common::label_as(
+        &dir.join("sim.mcap"),
+        &cdr,
+        harl::label_codec::LabelEncoding::Cdr,
+    );
+    let (a, ra) = read(&[&protobuf], &DatasetOptions::default());
+    let (b, rb) = read(&[&cdr], &DatasetOptions::default());
+    assert!(ra.transitions > 100);
+    assert_eq!((ra.transitions, ra.frames), (rb.transitions, rb.frames));
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(
+            (x.obs.log_time, x.reward, x.action, x.terminal, x.episode),
+            (y.obs.log_time, y.reward, y.action, y.terminal, y.episode)
+        );
+    }
+}
+
 fn harl_labels(path: &Path) -> std::collections::BTreeMap<u64, harl::proto::harl::v1::RewardLabel> {
     use prost::Message as _;
     let bytes = std::fs::read(path).expect("read");

@@ -8,7 +8,13 @@ use harl::pipeline::{LabelOptions, Quiet};
 /// Labels the simulator log `sim` into `out` with ground-truth maps, as `harl label`
 /// does by default.
 pub fn label(sim: &Path, out: &Path) {
-    let config = harl::Config::default();
+    label_as(sim, out, harl::label_codec::LabelEncoding::Protobuf);
+}
+
+/// [`label`] with the label channel in `encoding`.
+pub fn label_as(sim: &Path, out: &Path, encoding: harl::label_codec::LabelEncoding) {
+    let mut config = harl::Config::default();
+    config.output.label_encoding = encoding;
     let label = LabelOptions {
         write_options: harl::mcap_io::write_options(&config.output, 1),
         config,
