@@ -228,6 +228,11 @@ pub fn write_log_as<W: Write + Seek>(
     };
     put(&mut w, ch.calibration, START_NS, &calib).map_err(fail)?;
     let speed_at = |t: f64| 8.0 + 2.0 * (t / 5.0).sin();
+    // Values rounded as the JSON text rounds them, so both formats carry the same.
+    let round = |x: f64, digits: i32| {
+        let p = 10f64.powi(digits);
+        (x * p).round() / p
+    };
     for i in 0..frames {
         let t = START_NS + i * FRAME_NS;
         let png = &pngs[(i as usize / 25) % pngs.len()];
@@ -252,11 +257,6 @@ pub fn write_log_as<W: Write + Seek>(
             };
             put(&mut w, channel, t, &bytes).map_err(fail)?;
         }
-        // Values rounded as the JSON text rounds them, so both formats carry the same.
-        let round = |x: f64, digits: i32| {
-            let p = 10f64.powi(digits);
-            (x * p).round() / p
-        };
         let action = round((rng.next() - 0.5) * 0.4, 3);
         let bytes = if ros {
             ros2::float64(action)

@@ -220,9 +220,7 @@ impl ChannelDecoder {
                 self.calibration(log_time, &k, height)
             }
             Kind::Scalar(d) => d.decode(&self.topic, log_time, data).map(Decoded::Scalar),
-            Kind::Ros2Scalar(d) => d
-                .decode(&self.topic, log_time, data)
-                .and_then(|x| scalar::finite(&self.topic, log_time, x).map(Decoded::Scalar)),
+            Kind::Ros2Scalar(d) => d.decode(&self.topic, log_time, data).map(Decoded::Scalar),
         }
     }
 

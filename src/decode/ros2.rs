@@ -255,9 +255,9 @@ impl ScalarDecoder {
         Ok(Self { schema, path })
     }
 
-    /// The scalar in one message.
+    /// The scalar in one message; it must be finite, as for the other encodings.
     pub fn decode(&self, topic: &str, log_time: u64, data: &[u8]) -> Result<f64, DecodeError> {
         let v = read(topic, log_time, &self.schema, data, &[&self.path])?;
-        Ok(v.first().map_or(0.0, number))
+        super::scalar::finite(topic, log_time, v.first().map_or(0.0, number))
     }
 }
