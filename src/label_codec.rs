@@ -119,11 +119,8 @@ pub fn decode(message_encoding: &str, data: &[u8]) -> Result<RewardLabel, String
         "protobuf" => RewardLabel::decode(data).map_err(|e| e.to_string()),
         "cdr" => {
             let (schema, paths) = SCHEMA.as_ref().map_err(Clone::clone)?;
-            // The nested timestamp first, on its own; then the top-level rest.
-            let sec = schema.read(data, &[&paths[0]])?;
-            let nanosec = schema.read(data, &[&paths[1]])?;
-            let rest: Vec<&Path> = paths[2..].iter().collect();
-            let v = schema.read(data, &rest)?;
+            let all: Vec<&Path> = paths.iter().collect();
+            let v = schema.read(data, &all)?;
             let num = |v: &Value<'_>| match v {
                 Value::Number(x) => *x,
                 _ => 0.0,
@@ -134,24 +131,24 @@ pub fn decode(message_encoding: &str, data: &[u8]) -> Result<RewardLabel, String
             };
             Ok(RewardLabel {
                 timestamp: Some(prost_types::Timestamp {
-                    seconds: num(&sec[0]) as i64,
-                    nanos: num(&nanosec[0]) as i32,
+                    seconds: num(&v[0]) as i64,
+                    nanos: num(&v[1]) as i32,
                 }),
-                reward: num(&v[0]),
-                safety: num(&v[1]),
-                efficiency: num(&v[2]),
-                smoothness: num(&v[3]),
-                r#unsafe: num(&v[4]) != 0.0,
-                risk_probability: num(&v[5]),
-                risk_total: num(&v[6]),
-                risk_pedestrian: num(&v[7]),
-                risk_crossing: num(&v[8]),
-                risk_history: num(&v[9]),
-                speed_mps: num(&v[10]),
-                acceleration_mps2: num(&v[11]),
-                dt_s: num(&v[12]),
-                pedestrian_distance_m: opt(&v[13]),
-                action: opt(&v[14]),
+                reward: num(&v[2]),
+                safety: num(&v[3]),
+                efficiency: num(&v[4]),
+                smoothness: num(&v[5]),
+                r#unsafe: num(&v[6]) != 0.0,
+                risk_probability: num(&v[7]),
+                risk_total: num(&v[8]),
+                risk_pedestrian: num(&v[9]),
+                risk_crossing: num(&v[10]),
+                risk_history: num(&v[11]),
+                speed_mps: num(&v[12]),
+                acceleration_mps2: num(&v[13]),
+                dt_s: num(&v[14]),
+                pedestrian_distance_m: opt(&v[15]),
+                action: opt(&v[16]),
             })
         }
         other => Err(format!(

@@ -15,6 +15,10 @@ use std::collections::HashMap;
 /// Nesting deeper than this (sequences of messages inside messages) is refused.
 const MAX_DEPTH: usize = 64;
 
+/// A fixed-size array of messages longer than this is skipped element by element (its
+/// bytes bound the work) rather than measured once when the schema is parsed.
+const MAX_FIXED_ARRAY: usize = 4096;
+
 /// A primitive field type of ROS 2's interface definition language.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Prim {
@@ -126,6 +130,10 @@ struct Def {
 pub struct MsgSchema {
     /// Definitions; the root is the first.
     defs: Vec<Def>,
+    /// For each definition without strings or sequences (its size on the wire depends
+    /// only on where it starts, modulo 8): the bytes one value takes, by start offset
+    /// modulo 8. Skipping such a message is one step, not a walk over its fields.
+    fixed: Vec<Option<[usize; 8]>>,
 }
 
 /// A field of the root message by path: the field's index at each level.
@@ -289,8 +297,15 @@ impl MsgSchema {
                 fields,
             });
         }
-        let schema = Self { defs };
+        let mut schema = Self {
+            defs,
+            fixed: Vec::new(),
+        };
         schema.check_acyclic()?;
+        let mut memo = vec![None; schema.defs.len()];
+        schema.fixed = (0..schema.defs.len())
+            .map(|i| schema.fixed_sizes(i, &mut memo))
+            .collect();
         Ok(schema)
     }
 
@@ -314,6 +329,58 @@ impl MsgSchema {
         }
         let mut state = vec![0u8; self.defs.len()];
         (0..self.defs.len()).try_for_each(|i| visit(self, i, &mut state))
+    }
+
+    /// The sizes of one value of definition `def` by start offset modulo 8, if its
+    /// layout is fixed (no strings, no sequences, arrays of messages not longer than
+    /// [`MAX_FIXED_ARRAY`]); `memo` holds the answers so far. Terminates: definitions
+    /// hold each other only acyclically but through sequences, which end the walk.
+    fn fixed_sizes(&self, def: usize, memo: &mut [Option<Option<[usize; 8]>>]) -> Option<[usize; 8]> {
+        if let Some(known) = memo[def] {
+            return known;
+        }
+        let mut sizes = Some([0; 8]);
+        'starts: for start in 0..8usize {
+            let mut at = start;
+            for f in &self.defs[def].fields {
+                let n = match f.arity {
+                    Arity::One => 1,
+                    Arity::Array(n) => n,
+                    Arity::Sequence => {
+                        sizes = None;
+                        break 'starts;
+                    }
+                };
+                let step = match f.base {
+                    Base::Prim(Prim::String) => None,
+                    Base::Prim(_) if n == 0 => Some(0),
+                    Base::Prim(p) => n.checked_mul(p.size()).map(|len| {
+                        let pad = at.next_multiple_of(p.size()) - at;
+                        pad + len
+                    }),
+                    Base::Msg(_) if n > MAX_FIXED_ARRAY => None,
+                    Base::Msg(j) => self.fixed_sizes(j, memo).and_then(|inner| {
+                        let mut end = at;
+                        for _ in 0..n {
+                            end = end.checked_add(inner[end % 8])?;
+                        }
+                        Some(end - at)
+                    }),
+                };
+                match step.and_then(|step| at.checked_add(step)) {
+                    Some(end) => at = end,
+                    None => {
+                        sizes = None;
+                        break 'starts;
+                    }
+                }
+            }
+            if let Some(sizes) = sizes.as_mut() {
+                sizes[start] = at - start;
+            }
+        }
+        memo[def] = Some(sizes);
+        sizes
     }
 
     /// The root message's type, `pkg/Type`.
@@ -417,51 +484,81 @@ impl MsgSchema {
     }
 
     /// Reads the fields at `paths` from one CDR message, in one pass (in the message's
-    /// order, whatever the order asked); the values come back in the order asked. Of a
-    /// nested path, only one can be asked at a time.
+    /// order, whatever the order asked; nested paths under the same message read in the
+    /// same visit); the values come back in the order asked. The message is read only as
+    /// far as the last field asked.
     pub fn read<'a>(&self, data: &'a [u8], paths: &[&Path]) -> Result<Vec<Value<'a>>, String> {
         let mut r = Cdr::new(data)?;
         let mut order: Vec<usize> = (0..paths.len()).collect();
         order.sort_by(|&a, &b| paths[a].0.cmp(&paths[b].0));
-        let mut out = vec![Value::Other; paths.len()];
-        for i in order {
-            out[i] = self.read_path(&mut r, &paths[i].0)?;
+        if paths.iter().any(|p| p.0.is_empty()) {
+            return Err("an empty field path".into());
         }
+        let mut out = vec![Value::Other; paths.len()];
+        self.walk(&mut r, 0, 0, paths, &order, false, &mut out)?;
         Ok(out)
     }
 
-    /// From the reader's place, which is somewhere among the root's fields, reads the
-    /// field at `path`: fields before it are skipped; a field already passed is an error.
-    fn read_path<'a>(&self, r: &mut Cdr<'a>, path: &[usize]) -> Result<Value<'a>, String> {
-        let mut def = 0;
-        for (level, &i) in path.iter().enumerate() {
-            let d = &self.defs[def];
-            let start = if level == 0 { r.next_root_field } else { 0 };
-            if i < start {
-                return Err("fields asked out of order".into());
+    /// Reads, inside one message of definition `def`, the fields that `order` (indices
+    /// into `paths`, sorted by path) names at `level`; with `to_end` the reader is left
+    /// after the whole message, else after the last field read.
+    #[allow(clippy::too_many_arguments)]
+    fn walk<'a>(
+        &self,
+        r: &mut Cdr<'a>,
+        def: usize,
+        level: usize,
+        paths: &[&Path],
+        order: &[usize],
+        to_end: bool,
+        out: &mut [Value<'a>],
+    ) -> Result<(), String> {
+        let fields = &self.defs[def].fields;
+        let mut next = 0;
+        let mut k = 0;
+        while k < order.len() {
+            let i = paths[order[k]].0[level];
+            let end = k + order[k..]
+                .iter()
+                .take_while(|&&g| paths[g].0[level] == i)
+                .count();
+            let group = &order[k..end];
+            let f = fields
+                .get(i)
+                .ok_or_else(|| format!("no field {i} in `{}`", self.defs[def].name))?;
+            for g in &fields[next..i] {
+                self.skip(r, g, level)?;
             }
-            for f in &d.fields[start..i] {
-                self.skip(r, f, 0)?;
-            }
-            let f = &d.fields[i];
-            if level + 1 == path.len() {
-                let v = self.value(r, f)?;
-                // The reader now sits after this field; later paths continue from there.
-                if path.len() == 1 {
-                    r.next_root_field = i + 1;
-                } else {
-                    r.next_root_field = usize::MAX;
+            // Sorted, a path that ends here comes before any that go on inside it.
+            if paths[group[0]].0.len() == level + 1 {
+                if group.iter().any(|&g| paths[g].0.len() > level + 1) {
+                    return Err(format!("field `{}` asked with a field inside it", f.name));
                 }
-                return Ok(v);
+                let v = self.value(r, f, level)?;
+                for &g in group {
+                    out[g] = v.clone();
+                }
+            } else {
+                let (Base::Msg(j), Arity::One) = (f.base, f.arity) else {
+                    return Err(format!("`{}` is not a message", f.name));
+                };
+                if level + 1 > MAX_DEPTH {
+                    return Err(format!("messages nested deeper than {MAX_DEPTH}"));
+                }
+                self.walk(r, j, level + 1, paths, group, to_end || end < order.len(), out)?;
             }
-            if let Base::Msg(j) = f.base {
-                def = j;
+            next = i + 1;
+            k = end;
+        }
+        if to_end {
+            for g in &fields[next.min(fields.len())..] {
+                self.skip(r, g, level)?;
             }
         }
-        Err("an empty field path".into())
+        Ok(())
     }
 
-    fn value<'a>(&self, r: &mut Cdr<'a>, f: &Field) -> Result<Value<'a>, String> {
+    fn value<'a>(&self, r: &mut Cdr<'a>, f: &Field, depth: usize) -> Result<Value<'a>, String> {
         match (f.base, f.arity) {
             (Base::Prim(Prim::String), Arity::One) => r.string().map(Value::Text),
             (Base::Prim(p), Arity::One) => r.number(p).map(Value::Number),
@@ -476,7 +573,7 @@ impl MsgSchema {
                     .collect::<Result<_, _>>()
                     .map(Value::Numbers)
             }
-            _ => self.skip(r, f, 0).map(|()| Value::Other),
+            _ => self.skip(r, f, depth).map(|()| Value::Other),
         }
     }
 
@@ -519,9 +616,15 @@ impl MsgSchema {
             }
             Base::Msg(j) => {
                 let n = self.count(r, f.arity, 1)?;
-                for _ in 0..n {
-                    for g in &self.defs[j].fields {
-                        self.skip(r, g, depth + 1)?;
+                if let Some(sizes) = self.fixed[j] {
+                    for _ in 0..n {
+                        r.take(sizes[r.pos % 8])?;
+                    }
+                } else {
+                    for _ in 0..n {
+                        for g in &self.defs[j].fields {
+                            self.skip(r, g, depth + 1)?;
+                        }
                     }
                 }
             }
@@ -536,8 +639,6 @@ struct Cdr<'a> {
     body: &'a [u8],
     pos: usize,
     little: bool,
-    /// The root field the reader is at (for [`MsgSchema::read`]).
-    next_root_field: usize,
 }
 
 impl<'a> Cdr<'a> {
@@ -561,7 +662,6 @@ impl<'a> Cdr<'a> {
             body: &data[4..],
             pos: 0,
             little,
-            next_root_field: 0,
         })
     }
 
@@ -799,10 +899,53 @@ MSG: pkg/Nested\nint16 a\n";
             s.read(&message(true), &[&v, &x]).expect("any order"),
             vec![Value::Numbers(vec![1.0, -2.0, 3.5]), Value::Number(2.5)]
         );
-        assert!(
-            s.read(&message(true), &[&x, &stamp]).is_err(),
-            "a nested path after a later field"
+        let sec = s.path("header.stamp.sec").expect("sec");
+        let frame = s.path("header.frame_id").expect("frame_id");
+        assert_eq!(
+            s.read(&message(false), &[&x, &stamp, &frame, &sec, &stamp])
+                .expect("siblings under one message, in any order"),
+            vec![
+                Value::Number(2.5),
+                Value::Number(9.0),
+                Value::Text(b"cam"),
+                Value::Number(7.0),
+                Value::Number(9.0)
+            ]
         );
+        let header = s.path("header").expect("header");
+        assert!(
+            s.read(&message(true), &[&header, &sec]).is_err(),
+            "a message and a field inside it"
+        );
+    }
+
+    #[test]
+    fn fixed_layouts_are_skipped_from_any_offset() {
+        // `m` has a fixed layout whose size depends on where it starts (a byte, then
+        // an 8-aligned float64, then a byte); `pre` moves its start through every offset
+        // modulo 8. Reading `after` skips `m` by the precomputed sizes.
+        let text = "uint8[] pre\nMixed[2] m\nfloat64 after\n\
+================================================================================\n\
+MSG: pkg/Mixed\nuint8 a\nfloat64 b\nuint8 c\n";
+        let s = MsgSchema::parse("pkg/Top", text).expect("schema");
+        assert!(s.fixed[1].is_some() && s.fixed[0].is_none());
+        let after = s.path("after").expect("after");
+        for n in 0..9u8 {
+            let pre: Vec<u8> = (0..n).collect();
+            let mut w = CdrWriter::default();
+            w.bytes(&pre);
+            for k in 0..2u8 {
+                w.u8(k).f64(f64::from(k) + 0.5).u8(k + 10);
+            }
+            w.f64(-1.25 - f64::from(n));
+            let m = w.finish();
+            assert_eq!(
+                s.read(&m, &[&after]).expect("read"),
+                vec![Value::Number(-1.25 - f64::from(n))],
+                "{n} bytes before the array"
+            );
+            assert!(s.read(&m[..m.len() - 9], &[&after]).is_err());
+        }
     }
 
     #[test]
