@@ -412,6 +412,10 @@ pub struct Output {
     pub compression_level: u32,
     /// Target uncompressed chunk size in bytes.
     pub chunk_size: u64,
+    /// Copy the input's chunks as stored (their compression kept; harl's channels in
+    /// chunks of their own, with the compression above). `false` re-writes every
+    /// message into new chunks.
+    pub copy_chunks: bool,
     /// The label channel's encoding: `protobuf` (harl.v1.RewardLabel) or `cdr` (the
     /// ROS 2 message harl_msgs/msg/RewardLabel).
     pub label_encoding: crate::label_codec::LabelEncoding,
@@ -423,6 +427,7 @@ impl Default for Output {
             compression: Compression::Zstd,
             compression_level: 3,
             chunk_size: 1024 * 1024,
+            copy_chunks: true,
             label_encoding: crate::label_codec::LabelEncoding::Protobuf,
         }
     }

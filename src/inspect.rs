@@ -163,6 +163,7 @@ pub fn inspect_with_topic(path: &str, reward_topic: &str) -> Result<LogInfo, Err
             }
             Item::Attachment { .. } => info.attachments += 1,
             Item::Metadata { name, metadata } => info.metadata.push((name, metadata)),
+            Item::Chunk(_) => {}
         }
     }
     info.channels = channels.into_values().collect();

@@ -26,7 +26,7 @@ use crate::error::Error;
 use crate::map::ClassMap;
 use crate::mcap_io::summary::Summary;
 use crate::mcap_io::writer::{ChannelSpec, OutputChannel};
-use crate::mcap_io::{Item, LogWriter, RecordReader};
+use crate::mcap_io::{ChunkCopy, Item, LogWriter, RecordReader};
 use crate::proto::harl::v1::RewardLabel;
 use crate::risk::RiskTracker;
 use crate::segment::{ModelSource, NoMap, Source};
@@ -181,7 +181,12 @@ fn read_stage<R: Read>(
     mut to_write: Batcher<ToWrite>,
     mut to_decode: Batcher<ToDecode>,
 ) -> Result<ReadOutcome, Error> {
-    let mut reader = RecordReader::new(input);
+    // Raw chunks only for a full copy that copies chunks as stored.
+    let mut reader = if !sidecar && config.output.copy_chunks {
+        RecordReader::with_raw_chunks(input)
+    } else {
+        RecordReader::new(input)
+    };
     let mut schemas: HashMap<u16, Schema> = HashMap::new();
     let mut roles: HashMap<u16, Role> = HashMap::new();
     let mut out = ReadOutcome::default();
@@ -257,7 +262,11 @@ fn read_stage<R: Read>(
             }
             _ => true,
         };
-        let copied = sidecar || to_write.push(ToWrite::Copy(item));
+        // A record inside a chunk reaches the writer with the chunk.
+        let is_chunk = matches!(item, Item::Chunk(_));
+        let copied = sidecar
+            || reader.from_chunk()
+            || (to_write.push(ToWrite::Copy(item)) && (!is_chunk || to_write.flush()));
         if !sent || !copied {
             return Ok(out);
         }
@@ -750,7 +759,17 @@ where
         ));
     }
     let semantic_seen = Arc::new(AtomicBool::new(false));
-    let writer = LogWriter::new(output, write_options, sidecar, specs);
+    let verbatim = config.output.copy_chunks && !sidecar;
+    let copy = if verbatim {
+        ChunkCopy::Verbatim {
+            compression: config.output.compression,
+            level: config.output.compression_level,
+            chunk_size: config.output.chunk_size,
+        }
+    } else {
+        ChunkCopy::Rewrite
+    };
+    let writer = LogWriter::new(output, write_options, sidecar, copy, specs);
 
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

@@ -156,6 +156,112 @@ mod label {
         }
     }
 
+    /// The chunk records of a log (content after opcode and length), in file order.
+    fn chunk_records(bytes: &[u8]) -> Vec<Vec<u8>> {
+        let mut out = Vec::new();
+        let mut pos = 8;
+        while pos + 9 <= bytes.len() {
+            let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+            if bytes[pos] == 0x06 {
+                out.push(bytes[pos + 9..pos + 9 + len].to_vec());
+            }
+            if bytes[pos] == 0x0F {
+                break;
+            }
+            pos += 9 + len;
+        }
+        out
+    }
+
+    /// Issue 18: input chunks are copied as stored; the mcap crate reads the result,
+    /// sequentially and through its summary, to the same messages as the re-writing
+    /// run; labels are the same either way.
+    #[test]
+    fn chunks_are_copied_verbatim_and_read_back_by_the_mcap_crate() {
+        let dir = scratch("verbatim");
+        let input = fixture("sim_low_full.mcap");
+        let (out, reference) = (dir.join("out.mcap"), dir.join("ref.mcap"));
+        let config = dir.join("rewrite.toml");
+        std::fs::write(&config, "[output]\ncopy_chunks = false\n").expect("config");
+        label_ok(input.to_str().unwrap(), out.to_str().unwrap(), &["--quiet"]);
+        label_ok(
+            input.to_str().unwrap(),
+            reference.to_str().unwrap(),
+            &["--quiet", "--config", config.to_str().unwrap()],
+        );
+        let (in_bytes, out_bytes) = (std::fs::read(&input).unwrap(), std::fs::read(&out).unwrap());
+        let (ins, outs) = (chunk_records(&in_bytes), chunk_records(&out_bytes));
+        assert!(ins.len() > 5, "{} input chunks", ins.len());
+        assert_eq!(
+            outs.len(),
+            ins.len() + 1,
+            "the input's chunks and one of labels"
+        );
+        assert_eq!(
+            &outs[..ins.len()],
+            &ins[..],
+            "every input chunk byte for byte, in order"
+        );
+        let ref_chunks = chunk_records(&std::fs::read(&reference).unwrap());
+        assert!(
+            ins.iter().all(|c| !ref_chunks.contains(c)),
+            "the re-writing run really re-writes (so the test above can fail)"
+        );
+
+        let mine = messages(&out);
+        let theirs = messages(&reference);
+        let strip = |m: &[(String, u64, u64, u32, Vec<u8>)]| {
+            let mut v: Vec<_> = m
+                .iter()
+                .filter(|m| m.0 != "/harl/reward")
+                .cloned()
+                .collect();
+            v.sort();
+            v
+        };
+        assert_eq!(strip(&mine), strip(&theirs));
+        assert_eq!(strip(&mine), strip(&messages(&input)));
+        assert_eq!(labels(&out).len(), labels(&reference).len());
+        let mut a = labels(&out);
+        let mut b = labels(&reference);
+        a.sort_by_key(|l| l.0);
+        b.sort_by_key(|l| l.0);
+        assert_eq!(a, b);
+
+        // Through the summary: statistics, and each chunk index at a chunk whose
+        // messages, read by the crate, are the ones the message indexes point at.
+        let summary = mcap::Summary::read(&out_bytes)
+            .expect("summary")
+            .expect("present");
+        let stats = summary.stats.as_ref().expect("statistics");
+        assert_eq!(stats.message_count as usize, mine.len());
+        assert_eq!(stats.chunk_count as usize, outs.len());
+        assert_eq!(summary.chunk_indexes.len(), outs.len());
+        let mut by_index = 0;
+        for index in &summary.chunk_indexes {
+            let offsets = summary
+                .read_message_indexes(&out_bytes, index)
+                .expect("message indexes");
+            for (channel, entries) in offsets {
+                for e in entries {
+                    let m = summary
+                        .seek_message(&out_bytes, index, &e)
+                        .expect("message at its index entry");
+                    assert_eq!(m.channel.id, channel.id);
+                    assert_eq!(m.log_time, e.log_time);
+                    by_index += 1;
+                }
+            }
+        }
+        assert_eq!(by_index, mine.len());
+        assert_eq!(
+            metadata_record(&out, "harl")
+                .get("input")
+                .map(String::as_str),
+            Some("sim_low_full.mcap")
+        );
+    }
+
     /// Issue 9, item 2: a run that labels nothing is a failure, not a success.
     #[test]
     fn a_run_that_labels_no_frame_exits_3_unless_allow_empty() {

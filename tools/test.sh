@@ -3,7 +3,9 @@
 #   1. Python packages for the fixture scripts, the peer and the decode check;
 #   2. the harl binary, then the public Python mcap reader decoding harl's output
 #      (full and sidecar) and comparing every label with the Python peer; the label
-#      channel as a ROS 2 message decoded by mcap-ros2-support and rosbags;
+#      channel as a ROS 2 message decoded by mcap-ros2-support and rosbags; the
+#      verbatim chunk copy on logs of every chunk layout, read back by the Python and
+#      the TypeScript (@mcap/core, installed by npm) readers;
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
 #   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
 #      unit tests and the integration tests on the fixture logs; the trainer's crate.
@@ -11,6 +13,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 python3 -m pip install --quiet --disable-pip-version-check -r tools/requirements.txt
+if ! command -v node > /dev/null; then
+  echo "test.sh: Node.js is needed for the TypeScript MCAP reader; installing it"
+  (apt-get update -qq && apt-get install -y -qq nodejs npm) > /dev/null
+fi
+(cd tests/ts && npm ci --silent --no-audit --no-fund)
 
 cargo build --locked --bin harl
 harl=target/debug/harl
@@ -26,6 +33,7 @@ for log in crossing variants; do
   "$harl" label "fixtures/$log.mcap" -o "$out/$log.cdr.mcap" --label-encoding cdr --quiet
   python3 tests/python/check_ros2_output.py "$out/$log.mcap" "$out/$log.cdr.mcap"
 done
+python3 tests/python/check_verbatim.py "$harl"
 
 for log in crossing variants; do
   "$harl" label "fixtures/$log.mcap" -o "$out/$log.model.mcap" --quiet \

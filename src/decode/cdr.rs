@@ -335,7 +335,11 @@ impl MsgSchema {
     /// layout is fixed (no strings, no sequences, arrays of messages not longer than
     /// [`MAX_FIXED_ARRAY`]); `memo` holds the answers so far. Terminates: definitions
     /// hold each other only acyclically but through sequences, which end the walk.
-    fn fixed_sizes(&self, def: usize, memo: &mut [Option<Option<[usize; 8]>>]) -> Option<[usize; 8]> {
+    fn fixed_sizes(
+        &self,
+        def: usize,
+        memo: &mut [Option<Option<[usize; 8]>>],
+    ) -> Option<[usize; 8]> {
         if let Some(known) = memo[def] {
             return known;
         }
@@ -502,7 +506,7 @@ impl MsgSchema {
     /// Reads, inside one message of definition `def`, the fields that `order` (indices
     /// into `paths`, sorted by path) names at `level`; with `to_end` the reader is left
     /// after the whole message, else after the last field read.
-    #[allow(clippy::too_many_arguments)]
+    #[expect(clippy::too_many_arguments, reason = "one recursive walk, its state passed down")]
     fn walk<'a>(
         &self,
         r: &mut Cdr<'a>,
@@ -545,7 +549,15 @@ impl MsgSchema {
                 if level + 1 > MAX_DEPTH {
                     return Err(format!("messages nested deeper than {MAX_DEPTH}"));
                 }
-                self.walk(r, j, level + 1, paths, group, to_end || end < order.len(), out)?;
+                self.walk(
+                    r,
+                    j,
+                    level + 1,
+                    paths,
+                    group,
+                    to_end || end < order.len(),
+                    out,
+                )?;
             }
             next = i + 1;
             k = end;

@@ -5,9 +5,11 @@
 mod lengths;
 pub mod options;
 pub mod reader;
+pub mod records;
 pub mod summary;
+pub mod verbatim;
 pub mod writer;
 
 pub use options::write_options;
-pub use reader::{Item, ReadError, RecordReader};
-pub use writer::LogWriter;
+pub use reader::{Item, RawChunk, ReadError, RecordReader};
+pub use writer::{ChunkCopy, LogWriter};

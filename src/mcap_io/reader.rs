@@ -1,8 +1,12 @@
 //! Streaming reader: records one after another from any `Read`, through the mcap crate's
 //! sans-io linear reader. Memory scales with the record or chunk being read, never with
 //! the log's length. Chunk CRCs are checked before any of a chunk's records is yielded.
+//!
+//! With [`RecordReader::with_raw_chunks`] the reader also hands out each chunk as it was
+//! stored ([`RawChunk`]: compressed bytes, and where each message sits in it), after the
+//! records inside it, so a writer can copy the chunk without compressing it again.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::io::Read;
 use std::sync::Arc;
 
@@ -65,6 +69,24 @@ pub enum Item {
         /// Its key-value pairs.
         metadata: BTreeMap<String, String>,
     },
+    /// A chunk as stored (raw-chunk mode only), after the records inside it.
+    Chunk(Box<RawChunk>),
+}
+
+/// A chunk record as it was read, with what a writer needs to index it and, should it
+/// have to drop records from it, to write it anew.
+#[derive(Debug, Clone)]
+pub struct RawChunk {
+    /// The chunk record's content (after opcode and length), byte for byte.
+    pub record: Vec<u8>,
+    /// Its fields.
+    pub info: super::records::ChunkInfo,
+    /// The records inside, uncompressed.
+    pub records: Vec<u8>,
+    /// Each message inside: channel, log time, offset of its record in `records`.
+    pub messages: Vec<(u16, u64, u64)>,
+    /// The schemas and channels inside ([`Item::Schema`], [`Item::Channel`]).
+    pub defs: Vec<Item>,
 }
 
 /// Why a log cannot be read further.
@@ -121,6 +143,10 @@ pub struct RecordReader<R> {
     records: u64,
     in_summary: bool,
     done: bool,
+    /// Raw-chunk mode: items of the chunk being handed out, then the chunk itself.
+    raw: Option<VecDeque<Item>>,
+    /// Whether the last item came from inside a chunk (raw-chunk mode).
+    from_chunk: bool,
 }
 
 impl<R: Read> RecordReader<R> {
@@ -137,7 +163,30 @@ impl<R: Read> RecordReader<R> {
             records: 0,
             in_summary: false,
             done: false,
+            raw: None,
+            from_chunk: false,
         }
+    }
+
+    /// A reader that also hands out every chunk as stored ([`Item::Chunk`]), after the
+    /// schemas, channels and messages inside it ([`RecordReader::from_chunk`] tells
+    /// those apart from records outside chunks).
+    pub fn with_raw_chunks(source: R) -> Self {
+        let options = LinearReaderOptions::default()
+            .with_emit_chunks(true)
+            .with_validate_data_section_crc(true)
+            .with_record_length_limit(RECORD_LIMIT);
+        Self {
+            reader: LinearReader::new_with_options(options),
+            raw: Some(VecDeque::new()),
+            ..Self::new(source)
+        }
+    }
+
+    /// Whether the item last returned was a record inside a chunk (raw-chunk mode; such
+    /// records reach the writer as part of their [`Item::Chunk`]).
+    pub fn from_chunk(&self) -> bool {
+        self.from_chunk
     }
 
     /// Bytes read from the source so far.
@@ -148,10 +197,15 @@ impl<R: Read> RecordReader<R> {
     /// The next data-section record harl keeps, or `None` at the end of the log.
     /// Index and summary records are skipped: the writer makes its own.
     pub fn next_item(&mut self) -> Result<Option<Item>, ReadError> {
-        if self.done {
-            return Ok(None);
-        }
         loop {
+            if let Some(item) = self.raw.as_mut().and_then(VecDeque::pop_front) {
+                self.from_chunk = !matches!(item, Item::Chunk(_));
+                return Ok(Some(item));
+            }
+            self.from_chunk = false;
+            if self.done {
+                return Ok(None);
+            }
             let Some(event) = self.reader.next_event() else {
                 self.done = true;
                 return Ok(None);
@@ -195,6 +249,37 @@ impl<R: Read> RecordReader<R> {
                                 bytes: self.bytes,
                             }
                         })?;
+                    if let (
+                        Record::Chunk {
+                            header,
+                            data: compressed,
+                        },
+                        true,
+                    ) = (&record, self.raw.is_some())
+                    {
+                        if self.in_summary {
+                            continue;
+                        }
+                        let opened = open_chunk(header, compressed);
+                        match opened {
+                            Ok((items, mut chunk)) => {
+                                chunk.record = data.to_vec();
+                                if let Some(queue) = self.raw.as_mut() {
+                                    queue.extend(items);
+                                    queue.push_back(Item::Chunk(Box::new(chunk)));
+                                }
+                            }
+                            Err(what) => {
+                                self.done = true;
+                                return Err(ReadError::Format {
+                                    what: format!("corrupt log: chunk: {what}"),
+                                    record: self.records,
+                                    bytes: self.bytes,
+                                });
+                            }
+                        }
+                        continue;
+                    }
                     if let Some(item) = keep(&mut self.in_summary, record) {
                         return Ok(Some(item));
                     }
@@ -202,6 +287,119 @@ impl<R: Read> RecordReader<R> {
             }
         }
     }
+}
+
+/// Decompresses a chunk, checks its size and CRC, and reads the records inside.
+fn open_chunk(
+    header: &mcap::records::ChunkHeader,
+    compressed: &[u8],
+) -> Result<(Vec<Item>, RawChunk), String> {
+    let size = usize::try_from(header.uncompressed_size)
+        .ok()
+        .filter(|&n| n <= RECORD_LIMIT)
+        .ok_or_else(|| {
+            format!(
+                "{} bytes uncompressed, over the limit",
+                header.uncompressed_size
+            )
+        })?;
+    let records: Vec<u8> = match header.compression.as_str() {
+        "" => compressed.to_vec(),
+        "zstd" => zstd::bulk::decompress(compressed, size).map_err(|e| format!("zstd: {e}"))?,
+        "lz4" => {
+            let mut out = Vec::with_capacity(size);
+            let mut d = lz4::Decoder::new(compressed).map_err(|e| format!("lz4: {e}"))?;
+            (&mut d)
+                .take(size as u64 + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("lz4: {e}"))?;
+            out
+        }
+        other => {
+            return Err(format!(
+                "compression `zstd`, `lz4` or none, found `{other}`"
+            ));
+        }
+    };
+    if records.len() != size {
+        return Err(format!(
+            "{size} bytes uncompressed as its header says, found {}",
+            records.len()
+        ));
+    }
+    if header.uncompressed_crc != 0 {
+        let crc = crc32fast::hash(&records);
+        if crc != header.uncompressed_crc {
+            return Err(format!(
+                "CRC {:08x} as its header says, found {crc:08x}",
+                header.uncompressed_crc
+            ));
+        }
+    }
+    let mut items = Vec::new();
+    let mut messages = Vec::new();
+    let mut defs = Vec::new();
+    let mut pos = 0usize;
+    let mut in_summary = false;
+    while pos < records.len() {
+        let rest = &records[pos..];
+        if rest.len() < 9 {
+            return Err(format!(
+                "a record header at byte {pos} of its records, found {} bytes",
+                rest.len()
+            ));
+        }
+        let opcode = rest[0];
+        let len = u64::from_le_bytes(rest[1..9].try_into().unwrap_or_default());
+        let body = usize::try_from(len)
+            .ok()
+            .and_then(|n| rest.get(9..9usize.checked_add(n)?))
+            .ok_or_else(|| {
+                format!("a record of {len} bytes at byte {pos} of its records, which end first")
+            })?;
+        let record = super::lengths::check(opcode, body)
+            .and_then(|()| mcap::parse_record(opcode, body).map_err(|e| e.to_string()))
+            .map_err(|e| {
+                format!("record with opcode {opcode:#04x} at byte {pos} of its records: {e}")
+            })?;
+        match record {
+            Record::Schema { .. } | Record::Channel(_) => {
+                let item = keep(&mut in_summary, record);
+                defs.extend(item.clone());
+                items.extend(item);
+            }
+            Record::Message { header, data } => {
+                messages.push((header.channel_id, header.log_time, pos as u64));
+                items.push(Item::Message {
+                    header,
+                    data: Arc::from(data.as_ref()),
+                });
+            }
+            other => {
+                return Err(format!(
+                    "schema, channel and message records inside, found opcode {:#04x}",
+                    other.opcode()
+                ));
+            }
+        }
+        pos += 9 + body.len();
+    }
+    let info = super::records::ChunkInfo {
+        message_start_time: header.message_start_time,
+        message_end_time: header.message_end_time,
+        uncompressed_size: header.uncompressed_size,
+        uncompressed_crc: header.uncompressed_crc,
+        compression: header.compression.clone(),
+        compressed_size: header.compressed_size,
+    };
+    let chunk = RawChunk {
+        record: Vec::new(),
+        info,
+        records,
+        messages,
+        defs,
+    };
+    Ok((items, chunk))
 }
 
 /// Turns a parsed record into an owned item, or drops it.

@@ -5,11 +5,20 @@
 
 use std::collections::{BTreeMap, BTreeSet, HashSet};
 use std::io::{Seek, Write};
+use std::sync::Arc;
 
 use mcap::records::MessageHeader;
 use mcap::{McapError, WriteOptions};
 
 use super::reader::Item;
+use super::verbatim::VerbatimWriter;
+use crate::config::Compression;
+
+const LIBRARY: &str = concat!("harl ", env!("CARGO_PKG_VERSION"));
+
+fn io(e: std::io::Error) -> McapError {
+    McapError::Io(e)
+}
 
 /// One of harl's output channels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -35,10 +44,28 @@ pub struct ChannelSpec {
     pub message_encoding: &'static str,
 }
 
+/// How input chunks reach the output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkCopy {
+    /// Every input message re-written into new chunks (the mcap crate's writer).
+    Rewrite,
+    /// Input chunks copied as stored, harl's messages in chunks of their own
+    /// ([`VerbatimWriter`]); the reader must hand out raw chunks.
+    Verbatim {
+        /// harl's chunks' compression.
+        compression: Compression,
+        /// Its level.
+        level: u32,
+        /// Their size.
+        chunk_size: u64,
+    },
+}
+
 /// Writes the output log.
 pub struct LogWriter<W: Write + Seek> {
     pending: Option<(W, WriteOptions)>,
     writer: Option<mcap::Writer<W>>,
+    verbatim: Option<VerbatimWriter<W>>,
     sidecar: bool,
     specs: Vec<(OutputChannel, ChannelSpec)>,
     channels: BTreeMap<OutputChannel, u16>,
@@ -49,17 +76,36 @@ pub struct LogWriter<W: Write + Seek> {
 }
 
 impl<W: Write + Seek> LogWriter<W> {
-    /// A writer to `out`. With `sidecar`, input records are not copied. `specs` are the
-    /// output channels that may be written.
+    /// A writer to `out`. With `sidecar`, input records are not copied (and `copy` does
+    /// not matter). `specs` are the output channels that may be written.
     pub fn new(
         out: W,
         options: WriteOptions,
         sidecar: bool,
+        copy: ChunkCopy,
         specs: Vec<(OutputChannel, ChannelSpec)>,
     ) -> Self {
+        let (pending, verbatim) = match copy {
+            ChunkCopy::Verbatim {
+                compression,
+                level,
+                chunk_size,
+            } if !sidecar => (
+                None,
+                Some(VerbatimWriter::new(
+                    out,
+                    compression,
+                    level,
+                    chunk_size,
+                    LIBRARY,
+                )),
+            ),
+            _ => (Some((out, options)), None),
+        };
         Self {
-            pending: Some((out, options)),
+            pending,
             writer: None,
+            verbatim,
             sidecar,
             specs,
             channels: BTreeMap::new(),
@@ -92,6 +138,9 @@ impl<W: Write + Seek> LogWriter<W> {
 
     /// Copies one input record (nothing in sidecar mode but the header's presence).
     pub fn copy(&mut self, item: &Item) -> Result<(), McapError> {
+        if self.verbatim.is_some() {
+            return self.copy_verbatim(item).map_err(io);
+        }
         if self.sidecar {
             if let Item::Header { profile } = item {
                 self.open(profile)?;
@@ -157,6 +206,85 @@ impl<W: Write + Seek> LogWriter<W> {
                     self.open("")?.write_metadata(&record)?;
                 }
             }
+            Item::Chunk(_) => {
+                return Err(io(std::io::Error::other(
+                    "internal error: a raw chunk given to the re-writing writer",
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// [`LogWriter::copy`] for the verbatim writer.
+    fn copy_verbatim(&mut self, item: &Item) -> std::io::Result<()> {
+        self.define(item, false)?;
+        let Some(w) = self.verbatim.as_mut() else {
+            return Ok(());
+        };
+        match item {
+            Item::Header { profile } => w.header(profile),
+            Item::Schema { .. } | Item::Channel { .. } => Ok(()),
+            Item::Message { header, data } => {
+                if self.dropped.contains(&header.channel_id) {
+                    Ok(())
+                } else {
+                    w.message(header, data)
+                }
+            }
+            Item::Attachment { header, data } => w.attachment(
+                header.log_time,
+                header.create_time,
+                &header.name,
+                &header.media_type,
+                data,
+            ),
+            Item::Metadata { name, metadata } if name != "harl" => w.metadata(name, metadata),
+            Item::Metadata { .. } => Ok(()),
+            Item::Chunk(chunk) => {
+                for def in &chunk.defs {
+                    self.define(def, true)?;
+                }
+                match self.verbatim.as_mut() {
+                    Some(w) => w.raw_chunk(chunk, &self.dropped),
+                    None => Ok(()),
+                }
+            }
+        }
+    }
+
+    /// Registers a schema or channel with the verbatim writer (its record written unless
+    /// it sits in a chunk); channels on harl's topics are dropped.
+    fn define(&mut self, item: &Item, in_chunk: bool) -> std::io::Result<()> {
+        match item {
+            Item::Schema {
+                id,
+                name,
+                encoding,
+                data,
+            } => {
+                self.schema_ids.insert(*id);
+                if let Some(w) = self.verbatim.as_mut() {
+                    w.schema(*id, name, encoding, data, in_chunk)?;
+                }
+            }
+            Item::Channel {
+                id,
+                schema_id,
+                topic,
+                message_encoding,
+                metadata,
+            } => {
+                if self.is_output_topic(topic) {
+                    tracing::info!("dropping the input's earlier labels on {topic}");
+                    self.dropped.insert(*id);
+                } else {
+                    self.channel_ids.insert(*id);
+                    if let Some(w) = self.verbatim.as_mut() {
+                        w.channel(*id, *schema_id, topic, message_encoding, metadata, in_chunk)?;
+                    }
+                }
+            }
+            _ => {}
         }
         Ok(())
     }
@@ -183,6 +311,28 @@ impl<W: Write + Seek> LogWriter<W> {
             .unwrap_or(u16::MAX);
         self.schema_ids.insert(schema_id);
         self.channel_ids.insert(channel_id);
+        self.channels.insert(which, channel_id);
+        if let Some(w) = self.verbatim.as_mut() {
+            let schema: Arc<[u8]> = Arc::from(spec.schema);
+            w.schema(
+                schema_id,
+                spec.schema_name,
+                spec.schema_encoding,
+                &schema,
+                false,
+            )
+            .map_err(io)?;
+            w.channel(
+                channel_id,
+                schema_id,
+                &spec.topic,
+                spec.message_encoding,
+                &BTreeMap::new(),
+                false,
+            )
+            .map_err(io)?;
+            return Ok(channel_id);
+        }
         let writer = self.open("")?;
         writer.add_schema_with_id(
             schema_id,
@@ -197,7 +347,6 @@ impl<W: Write + Seek> LogWriter<W> {
             spec.message_encoding,
             &BTreeMap::new(),
         )?;
-        self.channels.insert(which, channel_id);
         Ok(channel_id)
     }
 
@@ -216,11 +365,23 @@ impl<W: Write + Seek> LogWriter<W> {
             publish_time: log_time,
         };
         self.sequence = self.sequence.wrapping_add(1);
+        if let Some(w) = self.verbatim.as_mut() {
+            return w.message(&header, data).map_err(io);
+        }
         self.open("")?.write_to_known_channel(&header, data)
     }
 
     /// Writes the metadata record, the summary and the footer; hands back the output.
     pub fn finish(mut self, metadata: mcap::records::Metadata) -> Result<W, McapError> {
+        if let Some(mut w) = self.verbatim.take() {
+            w.metadata(&metadata.name, &metadata.metadata).map_err(io)?;
+            tracing::debug!(
+                "{} chunks copied verbatim, {} written anew",
+                w.copied_chunks,
+                w.rewritten_chunks
+            );
+            return w.finish().map_err(io);
+        }
         let writer = self.open("")?;
         writer.write_metadata(&metadata)?;
         writer.finish()?;
