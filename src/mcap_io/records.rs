@@ -274,7 +274,6 @@ pub fn attachment(
 }
 
 /// Attachment index.
-#[expect(clippy::too_many_arguments, reason = "the record has these fields")]
 pub fn attachment_index(
     offset: u64,
     length: u64,
