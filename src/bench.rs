@@ -1,8 +1,10 @@
 //! `harl bench`: ground-truth labelling throughput (frames/s) and peak memory on
-//! generated logs of two lengths, each run in its own `harl label` process, side by side
-//! with the Python peer (`tools/peer_label.py`: the public `mcap` reader with numpy and
-//! scipy applying the same rules) on the same files in the same run, and the same scene
-//! as a ROS 2 recording (CDR) labelled with the ros2 preset.
+//! generated logs of two lengths, each run in its own `harl label` process on one
+//! thread, side by side with the Python peer (`tools/peer_label.py`: the public `mcap`
+//! reader with numpy and scipy applying the same rules) on the same files in the same
+//! run: the full copy-through (chunks copied verbatim), the sidecar, the full copy with
+//! every chunk re-written (`copy_chunks = false`), a plain file copy (as `cp`), and the
+//! same scene as a ROS 2 recording (CDR) labelled with the ros2 preset.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -79,6 +81,7 @@ struct Measure {
     frames: u64,
     fps: f64,
     rss_mib: f64,
+    seconds: f64,
 }
 
 impl Measure {
@@ -88,8 +91,27 @@ impl Measure {
             frames: v["frames"].as_u64().unwrap_or(0),
             fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
             rss_mib: v["peak_rss_bytes"].as_f64().unwrap_or(0.0) / (1 << 20) as f64,
+            seconds: v["seconds"].as_f64().unwrap_or(0.0),
         }
     }
+}
+
+/// The best of `runs` copies of `log` to `out` (as `cp` does: read, write, close), in
+/// MB/s of the file's size.
+fn measure_copy(log: &Path, out: &Path, runs: u32) -> Result<f64, Error> {
+    let size = std::fs::metadata(log).map(|m| m.len()).unwrap_or(0) as f64;
+    let mut best: f64 = 0.0;
+    for _ in 0..runs.max(1) {
+        let _ = std::fs::remove_file(out);
+        let start = std::time::Instant::now();
+        std::fs::copy(log, out).map_err(|e| Error::Write {
+            file: out.display().to_string(),
+            message: e.to_string(),
+        })?;
+        best = best.max(size / 1e6 / start.elapsed().as_secs_f64().max(1e-9));
+    }
+    let _ = std::fs::remove_file(out);
+    Ok(best)
 }
 
 /// `harl label LOG -o OUT --quiet EXTRA...` in its own process; its `--summary-json`.
@@ -122,11 +144,8 @@ fn run_label(
     Ok(serde_json::from_str(&text).unwrap_or_default())
 }
 
-fn measure_harl(log: &Path, out: &Path, sidecar: bool, runs: u32) -> Result<Measure, Error> {
-    measure_harl_with(log, out, sidecar, None, runs)
-}
-
-/// [`measure_harl`] with a configuration file.
+/// The best of `runs` runs of `harl label LOG -o OUT` on one thread (with `--sidecar`,
+/// with a configuration file).
 fn measure_harl_with(
     log: &Path,
     out: &Path,
@@ -173,6 +192,7 @@ fn measure_peer(args: &BenchArgs, log: &Path) -> Option<Measure> {
             frames: v["frames"].as_u64().unwrap_or(0),
             fps: v["frames_per_s"].as_f64().unwrap_or(0.0),
             rss_mib: v["peak_rss_mib"].as_f64().unwrap_or(0.0),
+            seconds: v["seconds"].as_f64().unwrap_or(0.0),
         };
         if best.is_none_or(|b| m.fps > b.fps) {
             best = Some(m);
@@ -500,19 +520,39 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
         file: ros2_config.display().to_string(),
         message: e.to_string(),
     })?;
-    println!(
-        "{:>8}  {:>11}  {:>10}  {:>13}  {:>10}  {:>11}  {:>9}  {:>8}  {:>9}  {:>8}",
+    let rewrite_config = args.dir.join("rewrite.toml");
+    let mut rewrite = Config::default();
+    rewrite.output.copy_chunks = false;
+    std::fs::write(&rewrite_config, rewrite.to_toml()).map_err(|e| Error::Write {
+        file: rewrite_config.display().to_string(),
+        message: e.to_string(),
+    })?;
+    let columns = [
         "frames",
         "harl fps",
-        "harl MiB",
+        "MiB",
         "sidecar fps",
-        "sidecar MiB",
+        "MiB",
+        "full/side",
+        "rewrite fps",
         "peer fps",
-        "peer MiB",
+        "MiB",
         "speedup",
+        "harl MB/s",
+        "cp MB/s",
+        "cp/harl",
         "ros2 fps",
-        "ros2/pb"
-    );
+        "ros2/pb",
+    ];
+    let row = |cells: &[String]| {
+        let line: Vec<String> = cells
+            .iter()
+            .zip(columns)
+            .map(|(c, h)| format!("{c:>w$}", w = h.len().max(6)))
+            .collect();
+        println!("{}", line.join("  "));
+    };
+    row(&columns.map(str::to_string));
     for frames in [args.frames, args.frames * args.scale] {
         let log = args.dir.join(format!("synth-{frames}.mcap"));
         if !log.exists() {
@@ -525,20 +565,34 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
             crate::synth::write_file_as(&ros2_log, frames, 1, true, crate::synth::Format::Ros2)?;
         }
         let out = args.dir.join(format!("synth-{frames}.labelled.mcap"));
-        let full = measure_harl(&log, &out, false, args.runs)?;
-        let side = measure_harl(
+        // Interleaved: each run measures every variant once, so a slow spell of a
+        // noisy machine falls on all of them, not on one.
+        let side_out = args.dir.join(format!("synth-{frames}.sidecar.mcap"));
+        let rewrite_out = args.dir.join(format!("synth-{frames}.rewrite.mcap"));
+        let ros2_out = args.dir.join(format!("synth-{frames}.ros2.labelled.mcap"));
+        let variants: [(&Path, &Path, bool, Option<&Path>); 4] = [
+            (&log, &out, false, None),
+            (&log, &side_out, true, None),
+            (&log, &rewrite_out, false, Some(&rewrite_config)),
+            (&ros2_log, &ros2_out, false, Some(&ros2_config)),
+        ];
+        let mut best = [Measure::default(); 4];
+        for _ in 0..args.runs.max(1) {
+            for (b, &(input, output, sidecar, config)) in best.iter_mut().zip(&variants) {
+                let m = measure_harl_with(input, output, sidecar, config, 1)?;
+                if m.fps > b.fps {
+                    *b = m;
+                }
+            }
+        }
+        let [full, side, rewritten, ros2] = best;
+        let cp = measure_copy(
             &log,
-            &args.dir.join(format!("synth-{frames}.sidecar.mcap")),
-            true,
+            &args.dir.join(format!("synth-{frames}.copy.mcap")),
             args.runs,
         )?;
-        let ros2 = measure_harl_with(
-            &ros2_log,
-            &args.dir.join(format!("synth-{frames}.ros2.labelled.mcap")),
-            false,
-            Some(&ros2_config),
-            args.runs,
-        )?;
+        let size_mb = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0) as f64 / 1e6;
+        let harl_mbs = size_mb / full.seconds.max(1e-9);
         let p = if peer { measure_peer(args, &log) } else { None };
         let (pf, pm, speedup) = match p {
             Some(p) => (
@@ -548,19 +602,23 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
             ),
             None => ("-".into(), "-".into(), "-".into()),
         };
-        println!(
-            "{:>8}  {:>11.0}  {:>10.1}  {:>13.0}  {:>10.1}  {:>11}  {:>9}  {:>8}  {:>9.0}  {:>7.2}x",
-            full.frames,
-            full.fps,
-            full.rss_mib,
-            side.fps,
-            side.rss_mib,
+        row(&[
+            full.frames.to_string(),
+            format!("{:.0}", full.fps),
+            format!("{:.1}", full.rss_mib),
+            format!("{:.0}", side.fps),
+            format!("{:.1}", side.rss_mib),
+            format!("{:.2}x", full.fps / side.fps),
+            format!("{:.0}", rewritten.fps),
             pf,
             pm,
             speedup,
-            ros2.fps,
-            ros2.fps / full.fps
-        );
+            format!("{harl_mbs:.0}"),
+            format!("{cp:.0}"),
+            format!("{:.1}x", cp / harl_mbs.max(1e-9)),
+            format!("{:.0}", ros2.fps),
+            format!("{:.2}x", ros2.fps / full.fps),
+        ]);
     }
     Ok(())
 }

@@ -28,6 +28,7 @@
 
 pub mod align;
 pub mod bench;
+pub mod bytes;
 pub mod config;
 pub mod decode;
 pub mod distance;

@@ -525,7 +525,8 @@ fn risk_stage(
             // The tracker sees every frame with a map, labelled or not.
             let risk = tracker.update(&map);
             if write_semantic {
-                let bytes = crate::proto::mono8_image(t, map.size as u32, map.data).encode_to_vec();
+                let bytes = crate::proto::mono8_image(t, map.size as u32, map.data.to_vec())
+                    .encode_to_vec();
                 if !to_write.push(ToWrite::Semantic { log_time: t, bytes }) {
                     return report;
                 }

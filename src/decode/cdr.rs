@@ -506,7 +506,10 @@ impl MsgSchema {
     /// Reads, inside one message of definition `def`, the fields that `order` (indices
     /// into `paths`, sorted by path) names at `level`; with `to_end` the reader is left
     /// after the whole message, else after the last field read.
-    #[expect(clippy::too_many_arguments, reason = "one recursive walk, its state passed down")]
+    #[expect(
+        clippy::too_many_arguments,
+        reason = "one recursive walk, its state passed down"
+    )]
     fn walk<'a>(
         &self,
         r: &mut Cdr<'a>,

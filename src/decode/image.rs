@@ -13,58 +13,7 @@ use crate::map::ClassMap;
 /// Largest image side accepted.
 const MAX_SIDE: u32 = 16_384;
 
-/// A byte range of a shared message buffer: image data without a copy.
-#[derive(Clone, PartialEq, Eq)]
-pub struct SharedBytes {
-    buf: Arc<[u8]>,
-    start: usize,
-    end: usize,
-}
-
-impl SharedBytes {
-    /// The range of `buf` that `part` (a subslice of it) covers.
-    pub(super) fn of(buf: &Arc<[u8]>, part: &[u8]) -> Self {
-        // `part` always lies inside `buf`; the clamps only keep a broken caller from
-        // turning into an out-of-bounds slice later.
-        let start = (part.as_ptr() as usize)
-            .saturating_sub(buf.as_ptr() as usize)
-            .min(buf.len());
-        Self {
-            buf: buf.clone(),
-            start,
-            end: (start + part.len()).min(buf.len()),
-        }
-    }
-
-    /// Bytes not backed by a message.
-    pub fn from_vec(v: Vec<u8>) -> Self {
-        let end = v.len();
-        Self {
-            buf: Arc::from(v),
-            start: 0,
-            end,
-        }
-    }
-}
-
-impl std::ops::Deref for SharedBytes {
-    type Target = [u8];
-    fn deref(&self) -> &[u8] {
-        &self.buf[self.start..self.end]
-    }
-}
-
-impl std::fmt::Debug for SharedBytes {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "<{} bytes>", self.end - self.start)
-    }
-}
-
-impl Default for SharedBytes {
-    fn default() -> Self {
-        Self::from_vec(Vec::new())
-    }
-}
+pub use crate::bytes::SharedBytes;
 
 /// An image as the log holds it.
 #[derive(Debug, Clone, PartialEq)]
@@ -383,7 +332,7 @@ pub fn class_map(
                     format!("`{encoding}`"),
                 ));
             }
-            Ok(ClassMap::resized(
+            Ok(ClassMap::resized_shared(
                 *width as usize,
                 *height as usize,
                 *step as usize,

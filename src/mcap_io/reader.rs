@@ -81,9 +81,8 @@ pub struct RawChunk {
     pub record: Vec<u8>,
     /// Its fields.
     pub info: super::records::ChunkInfo,
-    /// The records inside, uncompressed.
-    pub records: Vec<u8>,
-    /// Each message inside: channel, log time, offset of its record in `records`.
+    /// Each message inside: channel, log time, offset of its record in the chunk's
+    /// uncompressed records.
     pub messages: Vec<(u16, u64, u64)>,
     /// The schemas and channels inside ([`Item::Schema`], [`Item::Channel`]).
     pub defs: Vec<Item>,
@@ -147,6 +146,8 @@ pub struct RecordReader<R> {
     raw: Option<VecDeque<Item>>,
     /// Whether the last item came from inside a chunk (raw-chunk mode).
     from_chunk: bool,
+    /// Where chunks are decompressed (raw-chunk mode), kept from one to the next.
+    scratch: Vec<u8>,
 }
 
 impl<R: Read> RecordReader<R> {
@@ -165,6 +166,7 @@ impl<R: Read> RecordReader<R> {
             done: false,
             raw: None,
             from_chunk: false,
+            scratch: Vec::new(),
         }
     }
 
@@ -260,7 +262,7 @@ impl<R: Read> RecordReader<R> {
                         if self.in_summary {
                             continue;
                         }
-                        let opened = open_chunk(header, compressed);
+                        let opened = open_chunk(header, compressed, &mut self.scratch);
                         match opened {
                             Ok((items, mut chunk)) => {
                                 chunk.record = data.to_vec();
@@ -289,10 +291,52 @@ impl<R: Read> RecordReader<R> {
     }
 }
 
-/// Decompresses a chunk, checks its size and CRC, and reads the records inside.
+/// Decompresses the records of a chunk stored with `compression` into `out` (cleared
+/// first), which must come to `size` bytes.
+pub(crate) fn decompress(
+    compression: &str,
+    compressed: &[u8],
+    size: usize,
+    out: &mut Vec<u8>,
+) -> Result<(), String> {
+    out.clear();
+    match compression {
+        "" => out.extend_from_slice(compressed),
+        "zstd" => {
+            out.reserve(size);
+            zstd::bulk::Decompressor::new()
+                .and_then(|mut d| d.decompress_to_buffer(compressed, out))
+                .map_err(|e| format!("zstd: {e}"))?;
+        }
+        "lz4" => {
+            out.reserve(size);
+            let mut d = lz4::Decoder::new(compressed).map_err(|e| format!("lz4: {e}"))?;
+            (&mut d)
+                .take(size as u64 + 1)
+                .read_to_end(out)
+                .map_err(|e| format!("lz4: {e}"))?;
+        }
+        other => {
+            return Err(format!(
+                "compression `zstd`, `lz4` or none, found `{other}`"
+            ));
+        }
+    }
+    if out.len() != size {
+        return Err(format!(
+            "{size} bytes uncompressed as its header says, found {}",
+            out.len()
+        ));
+    }
+    Ok(())
+}
+
+/// Decompresses a chunk into `scratch`, checks its size and CRC, and reads the records
+/// inside.
 fn open_chunk(
     header: &mcap::records::ChunkHeader,
     compressed: &[u8],
+    scratch: &mut Vec<u8>,
 ) -> Result<(Vec<Item>, RawChunk), String> {
     let size = usize::try_from(header.uncompressed_size)
         .ok()
@@ -303,32 +347,10 @@ fn open_chunk(
                 header.uncompressed_size
             )
         })?;
-    let records: Vec<u8> = match header.compression.as_str() {
-        "" => compressed.to_vec(),
-        "zstd" => zstd::bulk::decompress(compressed, size).map_err(|e| format!("zstd: {e}"))?,
-        "lz4" => {
-            let mut out = Vec::with_capacity(size);
-            let mut d = lz4::Decoder::new(compressed).map_err(|e| format!("lz4: {e}"))?;
-            (&mut d)
-                .take(size as u64 + 1)
-                .read_to_end(&mut out)
-                .map_err(|e| format!("lz4: {e}"))?;
-            out
-        }
-        other => {
-            return Err(format!(
-                "compression `zstd`, `lz4` or none, found `{other}`"
-            ));
-        }
-    };
-    if records.len() != size {
-        return Err(format!(
-            "{size} bytes uncompressed as its header says, found {}",
-            records.len()
-        ));
-    }
+    decompress(&header.compression, compressed, size, scratch)?;
+    let records = &scratch[..];
     if header.uncompressed_crc != 0 {
-        let crc = crc32fast::hash(&records);
+        let crc = crc32fast::hash(records);
         if crc != header.uncompressed_crc {
             return Err(format!(
                 "CRC {:08x} as its header says, found {crc:08x}",
@@ -395,7 +417,6 @@ fn open_chunk(
     let chunk = RawChunk {
         record: Vec::new(),
         info,
-        records,
         messages,
         defs,
     };

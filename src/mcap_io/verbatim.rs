@@ -239,8 +239,15 @@ impl<W: Write> VerbatimWriter<W> {
         // the messages of later chunks that use them.
         self.close_chunk()?;
         let bad = |what: String| std::io::Error::new(std::io::ErrorKind::InvalidData, what);
+        // The stored records follow the fixed fields, the compression string and the
+        // records' u64 length.
+        let skip = 28 + 4 + chunk.info.compression.len() + 8;
+        let compressed = chunk.record.get(skip..).unwrap_or_default();
+        let size = usize::try_from(chunk.info.uncompressed_size).unwrap_or(usize::MAX);
+        let mut r = Vec::new();
+        super::reader::decompress(&chunk.info.compression, compressed, size, &mut r)
+            .map_err(bad)?;
         let mut pos = 0usize;
-        let r = &chunk.records;
         while pos + 9 <= r.len() {
             let opcode = r[pos];
             let len = u64::from_le_bytes(r[pos + 1..pos + 9].try_into().unwrap_or_default());

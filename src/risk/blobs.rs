@@ -278,9 +278,11 @@ mod tests {
     }
 
     fn rect(map: &mut ClassMap, x0: usize, y0: usize, w: usize, h: usize, class: u8) {
+        let size = map.size;
+        let data = map.data.make_mut();
         for y in y0..y0 + h {
             for x in x0..x0 + w {
-                map.data[y * map.size + x] = class;
+                data[y * size + x] = class;
             }
         }
     }
@@ -293,7 +295,7 @@ mod tests {
     fn diagonal_pixels_join_one_blob() {
         let mut m = ClassMap::filled(32, 1);
         for i in 0..12 {
-            m.data[i * 32 + i] = 12; // a diagonal line: 8-connected, not 4-connected
+            m.data.make_mut()[i * 32 + i] = 12; // a diagonal line: 8-connected, not 4-connected
         }
         let s = scan(&m);
         assert_eq!(s.blobs.len(), 1);

@@ -71,9 +71,10 @@ mod tests {
 
     fn with_pedestrian(on_road: bool) -> ClassMap {
         let mut m = ClassMap::filled(224, if on_road { 1 } else { 2 });
+        let data = m.data.make_mut();
         for y in 100..120 {
             for x in 50..56 {
-                m.data[y * 224 + x] = 12;
+                data[y * 224 + x] = 12;
             }
         }
         m
@@ -126,12 +127,12 @@ mod tests {
         let mut occluded = ClassMap::filled(224, 1);
         for y in 150..160 {
             for x in 0..224 {
-                occluded.data[y * 224 + x] = 27;
+                occluded.data.make_mut()[y * 224 + x] = 27;
             }
         }
         for y in 60..100 {
             for x in 100..170 {
-                occluded.data[y * 224 + x] = 15; // 2800 px > 5%
+                occluded.data.make_mut()[y * 224 + x] = 15; // 2800 px > 5%
             }
         }
         let a = t.update(&occluded);
@@ -139,7 +140,7 @@ mod tests {
         let mut with_ped = occluded.clone();
         for y in 100..120 {
             for x in 20..26 {
-                with_ped.data[y * 224 + x] = 12;
+                with_ped.data.make_mut()[y * 224 + x] = 12;
             }
         }
         t.update(&with_ped);

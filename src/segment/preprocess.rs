@@ -143,6 +143,12 @@ pub fn argmax_map(logits: &[f32], classes: usize, h: usize, w: usize, map_size: 
             *o = i as u8;
         }
     }
+    if w == map_size && h == map_size {
+        return ClassMap {
+            size: map_size,
+            data: crate::bytes::SharedBytes::from_vec(ids),
+        };
+    }
     ClassMap::resized(w, h, w, &ids, map_size)
 }
 

@@ -442,7 +442,7 @@ impl<'a> DatasetReader<'a> {
                 (Some(image), Some(map), Some(action)) => {
                     let image = self.image(time, &image, channels)?;
                     let map = match decode(time, &map, channels)? {
-                        Decoded::Map(map) => map.data.into(),
+                        Decoded::Map(map) => Arc::from(&*map.data),
                         _ => return Err(format!("message at log_time {time} ns: not a map")),
                     };
                     let obs = Observation {
