@@ -45,8 +45,10 @@ pub mod reward;
 pub mod risk;
 pub mod ros2_types;
 pub mod segment;
+pub mod serve;
 pub mod sim;
 pub mod synth;
+pub mod watch;
 
 pub use config::Config;
 pub use error::{Error, ErrorKind};

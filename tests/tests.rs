@@ -8,6 +8,7 @@
 )]
 
 mod ros2;
+mod serve;
 
 mod util {
     use std::path::{Path, PathBuf};
@@ -192,16 +193,13 @@ mod label {
         let (in_bytes, out_bytes) = (std::fs::read(&input).unwrap(), std::fs::read(&out).unwrap());
         let (ins, outs) = (chunk_records(&in_bytes), chunk_records(&out_bytes));
         assert!(ins.len() > 5, "{} input chunks", ins.len());
+        let copied: Vec<&Vec<u8>> = outs.iter().filter(|c| ins.contains(c)).collect();
         assert_eq!(
-            outs.len(),
-            ins.len() + 1,
-            "the input's chunks and one of labels"
-        );
-        assert_eq!(
-            &outs[..ins.len()],
-            &ins[..],
+            copied,
+            ins.iter().collect::<Vec<_>>(),
             "every input chunk byte for byte, in order"
         );
+        assert!(outs.len() > ins.len(), "and chunks of labels between them");
         let ref_chunks = chunk_records(&std::fs::read(&reference).unwrap());
         assert!(
             ins.iter().all(|c| !ref_chunks.contains(c)),

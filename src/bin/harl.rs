@@ -70,6 +70,70 @@ enum Command {
     },
     /// Simulate the occluded-crossing scenario into a log `harl label` takes.
     Simulate(SimulateArgs),
+    /// Label logs over HTTP: POST /v1/label streams the labelled log back.
+    Serve(ServeArgs),
+    /// Label every recording that lands under SRC into DST, once each.
+    Watch(WatchArgs),
+}
+
+#[derive(clap::Args)]
+struct WatchArgs {
+    /// Directory where recordings land (searched recursively for *.mcap).
+    src: PathBuf,
+    /// Directory for the labelled logs (NAME.labelled.mcap, same subdirectories).
+    dst: PathBuf,
+    /// Seconds between listings; a file is taken once it has not changed for one.
+    #[arg(long, default_value_t = 5.0)]
+    interval: f64,
+    /// Label what is there (once it stops growing) and exit.
+    #[arg(long)]
+    once: bool,
+    /// A TOML file overriding any default (see `harl config`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// A ResNet18-UNet in ONNX, loaded once (as for `harl label`).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The inference engine for --model.
+    #[arg(long, value_enum, default_value = "auto")]
+    engine: harl::segment::engine::EngineKind,
+    /// The onnxruntime shared library.
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// Threads for compression and inference (default: all cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Address to listen on (port 0: any free port, printed on stderr).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    listen: std::net::SocketAddr,
+    /// A TOML file overriding any default (see `harl config`).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// A ResNet18-UNet in ONNX, loaded once: segments frames of logs without maps.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// The inference engine for --model (as for `harl label`).
+    #[arg(long, value_enum, default_value = "auto")]
+    engine: harl::segment::engine::EngineKind,
+    /// The onnxruntime shared library (as for `harl label`).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// Labelling requests at once; more get 503 with Retry-After (default: the cores).
+    #[arg(long)]
+    max_concurrent: Option<usize>,
+    /// Largest request body, MiB.
+    #[arg(long, default_value_t = 65_536)]
+    max_body_mib: u64,
+    /// Drop a request whose body sends nothing for this many seconds.
+    #[arg(long, default_value_t = 60.0)]
+    idle_timeout_s: f64,
+    /// After SIGTERM, in-flight requests get this many seconds to finish.
+    #[arg(long, default_value_t = 30.0)]
+    drain_timeout_s: f64,
 }
 
 #[derive(clap::Args)]
@@ -238,18 +302,18 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         None => harl::segment::Source::GroundTruth,
         Some(path) => {
             let loading = Instant::now();
-            let loaded =
-                harl::segment::engine::load(args.engine, path, &config, args.ort_lib.as_deref())?;
+            let (source, choice) = load_model(
+                path,
+                args.engine,
+                args.ort_lib.as_deref(),
+                &config,
+                threads,
+                args.prefer_model,
+            )?;
             model_load_s = Some(loading.elapsed().as_secs_f64());
-            metadata.insert("engine_choice".to_string(), loaded.choice.clone());
-            engine_choice = Some(loaded.choice);
-            harl::segment::Source::Model(harl::segment::ModelSource {
-                engine: Arc::from(loaded.engine),
-                workers: threads,
-                prefer: args.prefer_model,
-                sha256: loaded.file.sha256,
-                file: path.display().to_string(),
-            })
+            metadata.insert("engine_choice".to_string(), choice.clone());
+            engine_choice = Some(choice);
+            source
         }
     };
     let name = input.name.clone();
@@ -289,6 +353,118 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         })?;
     }
     Ok(())
+}
+
+/// Loads a model as the source of maps; also says which engine was chosen.
+fn load_model(
+    path: &std::path::Path,
+    engine: harl::segment::engine::EngineKind,
+    ort_lib: Option<&std::path::Path>,
+    config: &Config,
+    threads: usize,
+    prefer: bool,
+) -> Result<(harl::segment::Source, String), Error> {
+    let loaded = harl::segment::engine::load(engine, path, config, ort_lib)?;
+    let source = harl::segment::Source::Model(harl::segment::ModelSource {
+        engine: Arc::from(loaded.engine),
+        workers: threads,
+        prefer,
+        sha256: loaded.file.sha256,
+        file: path.display().to_string(),
+    });
+    Ok((source, loaded.choice))
+}
+
+fn serve(args: ServeArgs) -> Result<(), Error> {
+    let config = match &args.config {
+        Some(path) => Config::from_file(path)?,
+        None => Config::default(),
+    };
+    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let max_concurrent = args.max_concurrent.unwrap_or(cores);
+    if max_concurrent == 0 {
+        return Err(Error::Usage("--max-concurrent must be at least 1".into()));
+    }
+    for (flag, v) in [
+        ("--idle-timeout-s", args.idle_timeout_s),
+        ("--drain-timeout-s", args.drain_timeout_s),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(Error::Usage(format!(
+                "{flag} must be a positive number of seconds, found {v}"
+            )));
+        }
+    }
+    let source = match &args.model {
+        None => harl::segment::Source::GroundTruth,
+        Some(path) => {
+            let (source, choice) = load_model(
+                path,
+                args.engine,
+                args.ort_lib.as_deref(),
+                &config,
+                1,
+                false,
+            )?;
+            eprintln!("harl serve: model {} loaded ({choice})", path.display());
+            source
+        }
+    };
+    harl::serve::run(harl::serve::ServeOptions {
+        listen: args.listen,
+        config,
+        source,
+        max_concurrent,
+        max_body_bytes: args.max_body_mib.saturating_mul(1 << 20),
+        idle_timeout: std::time::Duration::from_secs_f64(args.idle_timeout_s),
+        drain_timeout: std::time::Duration::from_secs_f64(args.drain_timeout_s),
+        on_ready: Box::new(move |addr| {
+            eprintln!(
+                "harl serve: listening on http://{addr} (at most {max_concurrent} requests at once)"
+            );
+        }),
+    })
+}
+
+fn watch(args: WatchArgs) -> Result<(), Error> {
+    let config = match &args.config {
+        Some(path) => Config::from_file(path)?,
+        None => Config::default(),
+    };
+    if !(args.interval.is_finite() && args.interval > 0.0) {
+        return Err(Error::Usage(format!(
+            "--interval must be a positive number of seconds, found {}",
+            args.interval
+        )));
+    }
+    let threads = match args.threads {
+        Some(0) => return Err(Error::Usage("--threads must be at least 1".into())),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, usize::from),
+    };
+    let source = match &args.model {
+        None => harl::segment::Source::GroundTruth,
+        Some(path) => {
+            load_model(
+                path,
+                args.engine,
+                args.ort_lib.as_deref(),
+                &config,
+                threads,
+                false,
+            )?
+            .0
+        }
+    };
+    harl::watch::run(harl::watch::WatchOptions {
+        src: args.src,
+        dst: args.dst,
+        interval: std::time::Duration::from_secs_f64(args.interval),
+        once: args.once,
+        config,
+        source,
+        threads,
+    })
 }
 
 fn import(dataset: harl::import::Dataset) -> Result<(), harl::import::ImportError> {
@@ -393,6 +569,8 @@ fn run(cli: Cli) -> Result<(), Failure> {
         )?),
         Command::Import { dataset } => Ok(import(dataset)?),
         Command::Simulate(args) => Ok(simulate(args)?),
+        Command::Serve(args) => Ok(serve(args)?),
+        Command::Watch(args) => Ok(watch(args)?),
     }
 }
 

@@ -1,5 +1,6 @@
 //! The verbatim writer: input chunks go to the output as they were stored (compressed
-//! bytes, CRC and all), harl's own messages into chunks of their own, and a summary
+//! bytes, CRC and all), harl's own messages into chunks of their own (closed before each
+//! input chunk, so labels stay near their frames in file order), and a summary
 //! (schemas, channels, statistics, chunk, attachment and metadata indexes, summary
 //! offsets) covers both. Message indexes are written after every chunk from where its
 //! messages sit. Needs `Write` only: nothing is seeked, so the output can be a pipe.
@@ -213,8 +214,10 @@ impl<W: Write> VerbatimWriter<W> {
         if chunk.messages.iter().any(|m| dropped.contains(&m.0)) {
             return self.rewrite(chunk, dropped);
         }
-        // harl's own chunk stays open: chunks need not follow each other in time, and
-        // its records (harl's channels are outside chunks) depend on nothing in this one.
+        // harl's messages so far go out first, in a chunk of their own: a reader going
+        // through the file in order (pairing each frame with its label) then finds a
+        // label at most an input chunk (and the pipeline's depth) after its frame.
+        self.close_chunk()?;
         let start = self.pos;
         let mut head = vec![op::CHUNK];
         head.extend_from_slice(&(chunk.record.len() as u64).to_le_bytes());
