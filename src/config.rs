@@ -62,6 +62,8 @@ pub struct Config {
     pub model: Model,
     /// How the output log is written.
     pub output: Output,
+    /// What `harl quality` counts as a frame that needs yielding.
+    pub quality: crate::quality::Definition,
 }
 
 /// Channel topics (INTERFACE.md).
@@ -696,6 +698,14 @@ impl Config {
                 "output.chunk_size",
                 "must be in 1024..=1073741824 bytes",
                 self.output.chunk_size,
+            ));
+        }
+        positive("quality.ahead_m", self.quality.ahead_m)?;
+        if !(self.quality.horizon_s.is_finite() && self.quality.horizon_s >= 0.0) {
+            return Err(invalid(
+                "quality.horizon_s",
+                "must be a number of seconds, 0 or more",
+                self.quality.horizon_s,
             ));
         }
         Ok(())

@@ -41,6 +41,7 @@ pub mod map;
 pub mod mcap_io;
 pub mod pipeline;
 pub mod proto;
+pub mod quality;
 pub mod reward;
 pub mod risk;
 pub mod ros2_types;

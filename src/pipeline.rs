@@ -603,6 +603,7 @@ fn write_stage<W: Write + Seek>(
     mut writer: LogWriter<W>,
     mut metadata: BTreeMap<String, String>,
     file: &str,
+    aborted: &AtomicBool,
 ) -> Result<W, Error> {
     let fail = |e: mcap::McapError| Error::Write {
         file: file.to_string(),
@@ -625,6 +626,12 @@ fn write_stage<W: Write + Seek>(
                 ToWrite::Metadata(extra) => metadata.extend(extra),
             }
         }
+    }
+    if aborted.load(Ordering::Acquire) {
+        return Err(Error::Write {
+            file: file.to_string(),
+            message: "the run failed; the output is left without its summary".into(),
+        });
     }
     writer
         .finish(mcap::records::Metadata {
@@ -785,13 +792,20 @@ where
     let (segment_tx, segment_rx) = channel::<Vec<AlignedFrame>>(DEPTH);
     let (risk_tx, risk_rx) = channel::<Vec<Segmented>>(DEPTH);
 
+    // A stage that fails sets `aborted` while it still holds a sender to the writer, so
+    // the writer, which finishes only once every sender is gone, sees it and leaves the
+    // output without its summary and footer: a stream already handed on (stdout, an
+    // HTTP answer) then cannot pass for a whole log.
+    let aborted = Arc::new(AtomicBool::new(false));
     let results = runtime.block_on(async move {
+        let guarded = |tx: &Sender<Vec<ToWrite>>| (tx.clone(), aborted.clone());
         let file = input_name.clone();
         let c = config.clone();
         let reader_write = Batcher::new(write_tx.clone());
         let seen = semantic_seen.clone();
+        let (hold, abort) = guarded(&write_tx);
         let read = tokio::task::spawn_blocking(move || {
-            read_stage(
+            let r = read_stage(
                 input,
                 &c,
                 &file,
@@ -800,21 +814,40 @@ where
                 &seen,
                 reader_write,
                 Batcher::new(decode_tx),
-            )
+            );
+            if r.is_err() {
+                abort.store(true, Ordering::Release);
+            }
+            drop(hold);
+            r
         });
         let (c, file) = (config.clone(), input_name.clone());
+        let (hold, abort) = guarded(&write_tx);
         let decode = tokio::task::spawn_blocking(move || {
-            decode_stage(&c, &file, recover, decode_rx, Batcher::new(align_tx))
+            let r = decode_stage(&c, &file, recover, decode_rx, Batcher::new(align_tx));
+            if r.is_err() {
+                abort.store(true, Ordering::Release);
+            }
+            drop(hold);
+            r
         });
         let c = config.clone();
         let align = tokio::task::spawn_blocking(move || align_stage(&c, align_rx, segment_tx));
         let c = config.clone();
-        let segment = tokio::task::spawn_blocking(move || match &source {
-            Source::GroundTruth => {
-                ground_truth_stage(segment_rx, risk_tx);
-                Ok(())
+        let (hold, abort) = guarded(&write_tx);
+        let segment = tokio::task::spawn_blocking(move || {
+            let r = match &source {
+                Source::GroundTruth => {
+                    ground_truth_stage(segment_rx, risk_tx);
+                    Ok(())
+                }
+                Source::Model(model) => model_stage(model, &semantic_seen, &c, segment_rx, risk_tx),
+            };
+            if r.is_err() {
+                abort.store(true, Ordering::Release);
             }
-            Source::Model(model) => model_stage(model, &semantic_seen, &c, segment_rx, risk_tx),
+            drop(hold);
+            r
         });
         let c = config.clone();
         let risk_write = Batcher::new(write_tx);
@@ -822,8 +855,10 @@ where
             risk_stage(&c, write_semantic, progress.as_ref(), risk_rx, risk_write)
         });
         let file = input_name.clone();
-        let write =
-            tokio::task::spawn_blocking(move || write_stage(write_rx, writer, metadata, &file));
+        let abort = aborted.clone();
+        let write = tokio::task::spawn_blocking(move || {
+            write_stage(write_rx, writer, metadata, &file, &abort)
+        });
         (
             read.await,
             decode.await,

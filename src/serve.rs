@@ -8,7 +8,8 @@
 //! MCAP footer (no reader takes it for a whole log).
 //!
 //! Also `GET /healthz`, `/readyz`, `/metrics` (Prometheus text), `/v1/config`. At most
-//! `max_concurrent` labelling requests run; more get 503 with `Retry-After` at once.
+//! `max_concurrent` labelling requests run; more get 503 with `Retry-After` at once
+//! (a client sending `Expect: 100-continue` gets it before uploading anything).
 //! SIGTERM or SIGINT stops accepting, lets in-flight requests finish within the drain
 //! deadline, then exits.
 
@@ -381,13 +382,40 @@ fn text(status: StatusCode, body: String) -> Response {
         .into_response()
 }
 
+/// A body left unread makes the connection close under a client still sending, which
+/// then loses the answer; so a refused or failed request's body is read and dropped,
+/// up to [`DISCARD_BYTES`] and [`DISCARD_TIME`], while the answer goes out.
+const DISCARD_BYTES: u64 = 64 << 20;
+const DISCARD_TIME: Duration = Duration::from_secs(10);
+
+async fn discard(mut body: Body) {
+    let deadline = tokio::time::Instant::now() + DISCARD_TIME;
+    let mut left = DISCARD_BYTES;
+    while let Ok(Some(Ok(frame))) = tokio::time::timeout_at(deadline, body.frame()).await {
+        let n = frame.data_ref().map_or(0, |d| d.len() as u64);
+        if n > left {
+            break;
+        }
+        left -= n;
+    }
+}
+
 async fn label(
     State(s): State<Arc<AppState>>,
     Query(q): Query<LabelQuery>,
+    headers: axum::http::HeaderMap,
     body: Body,
 ) -> Response {
     let started = Instant::now();
     let Ok(permit) = s.permits.clone().try_acquire_owned() else {
+        // A client waiting for `100 Continue` has sent nothing: reading the body would
+        // ask it to upload, only to drop the upload.
+        let waits = headers
+            .get(header::EXPECT)
+            .is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"100-continue"));
+        if !waits {
+            tokio::spawn(discard(body));
+        }
         s.metrics.status(StatusCode::SERVICE_UNAVAILABLE);
         return (
             StatusCode::SERVICE_UNAVAILABLE,
@@ -439,6 +467,9 @@ async fn label(
                 break;
             }
             if in_tx.send(data).await.is_err() {
+                // The run ended early (a bad log): the rest is read and dropped so
+                // that the client gets to read the answer.
+                discard(body).await;
                 break;
             }
         }

@@ -431,3 +431,102 @@ fn the_watcher_labels_each_recording_once_across_restarts() {
     let third = watch(&["--config", config.to_str().unwrap()]);
     assert!(third.iter().all(|v| v["status"] == "labelled"), "{third:?}");
 }
+
+#[test]
+fn the_watcher_waits_for_a_recording_to_stop_growing() {
+    let dir = scratch("watch-growing");
+    let (src, dst) = (dir.join("in"), dir.join("out"));
+    std::fs::create_dir_all(&src).unwrap();
+    let full = std::fs::read(fixture("crossing.mcap")).unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_harl"))
+        .args([
+            "watch",
+            src.to_str().unwrap(),
+            dst.to_str().unwrap(),
+            "--interval",
+            "0.5",
+        ])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start harl watch");
+    // The recording arrives in pieces, far faster than the watcher lists: it must not
+    // be taken (half a log would fail or give fewer labels) until the last piece.
+    let path = src.join("growing.mcap");
+    let mut f = std::fs::File::create(&path).unwrap();
+    for piece in full.chunks(full.len() / 20 + 1) {
+        f.write_all(piece).unwrap();
+        f.flush().unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    drop(f);
+    let out = dst.join("growing.labelled.mcap");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !out.exists() {
+        assert!(
+            Instant::now() < deadline,
+            "the watcher never labelled the recording"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    let _ = child.kill();
+    let mut stdout = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut stdout)
+        .unwrap();
+    let _ = child.wait();
+    let lines: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("JSON line"))
+        .collect();
+    assert_eq!(lines.len(), 1, "{stdout}");
+    assert_eq!(lines[0]["status"], "labelled", "{stdout}");
+    assert_eq!(lines[0]["labelled"], 80, "{stdout}");
+    assert_eq!(
+        label_messages(&std::fs::read(&out).unwrap()),
+        labelled_on_disk(&fixture("crossing.mcap"), &dir)
+    );
+}
+
+#[test]
+fn a_failure_after_the_answer_began_cuts_it_before_the_footer() {
+    let dir = scratch("serve-cut");
+    let input = dir.join("long.mcap");
+    run_ok(&["synth", "-o", input.to_str().unwrap(), "--frames", "3000"]);
+    let log = std::fs::read(&input).unwrap();
+    let server = Server::start(&[]);
+    // The upload ends in the middle of a record: a truncated log, found out only once
+    // the first megabyte of the answer has gone.
+    let (status, _, body, complete) = post(&server, "/v1/label", &log[..log.len() * 7 / 10]);
+    assert_eq!(status, 200);
+    assert!(body.len() > 1 << 20, "{} bytes", body.len());
+    assert!(!complete, "the chunked answer must not end normally");
+    assert!(!body.ends_with(b"\x89MCAP0\r\n"), "no MCAP footer");
+    assert!(mcap::Summary::read(&body).map_or(true, |s| s.is_none()));
+    let (_, metrics) = get(&server, "/metrics");
+    assert!(
+        metrics.contains("harl_errors_total{kind=\"bad_input\"} 1"),
+        "{metrics}"
+    );
+    // `harl label - -o -` leaves the same: no footer on stdout after a failure.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_harl"))
+        .args(["label", "-", "-o", "-"])
+        .stdin(
+            std::fs::File::open(&input)
+                .map(|_| {
+                    let cut = dir.join("cut.mcap");
+                    std::fs::write(&cut, &log[..log.len() * 7 / 10]).unwrap();
+                    std::fs::File::open(cut).unwrap()
+                })
+                .unwrap(),
+        )
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(3));
+    assert!(!out.stdout.ends_with(b"\x89MCAP0\r\n"));
+}

@@ -2,19 +2,22 @@
 """Load test of `harl serve` on loopback, bounded in requests and time.
 
     python3 tools/load_test.py [--harl target/release/harl] [--dir target/loadtest]
-        [--frames 1000] [--scale 10] [--clients 8 64] [--requests 48] [--concurrent N]
+        [--sizes 1000 10000 50000] [--clients 8 64] [--requests 48] [--concurrent N]
 
-For each log size (FRAMES and FRAMES*SCALE frames, made by `harl synth`), a fresh
+For each log size (frames per log, logs made by `harl synth`), a fresh
 server (`harl serve --listen 127.0.0.1:0 --max-concurrent N`) takes REQUESTS uploads from
 each number of CLIENTS threads: valid logs, malformed bodies (random bytes) and truncated
 logs (the first half of a valid one) mixed in, every body sent in 64 KiB pieces with
-chunked transfer encoding. A 503 is retried after its Retry-After. Printed per run:
+chunked transfer encoding (256 KiB chunks) after `Expect: 100-continue` (as curl sends
+large bodies: a refused request costs no upload). A 503 (which must carry Retry-After)
+is retried with backoff from 20 ms doubling to the header's 1 s, jittered.
+Printed per run:
 - throughput (frames of valid requests over the run's wall time) against `harl label`
   of the same valid logs from disk, N processes at a time, on the same machine;
 - p50 / p99 request latency; for valid requests, the time to the answer's first byte and
   whether it came before the upload's last byte; 503s seen;
-- the server's peak resident memory (VmHWM) per log size, so it can be compared as logs
-  grow SCALE times;
+- the server's peak resident memory (VmHWM) per run, to compare as the logs grow;
+- the CPU time the load generator itself used (it shares the machine with the server);
 - checks: every valid answer's label messages equal the ones `harl label` writes for the
   log (read with the public Python mcap reader); every malformed or truncated body got
   422 (or, if the answer had begun, a body cut before the MCAP footer).
@@ -22,12 +25,12 @@ Exit 0 when every check holds, 1 otherwise. Stops by itself (each request has a 
 """
 
 import argparse
-import http.client
 import io
 import json
 import os
 import random
 import re
+import socket
 import subprocess
 import sys
 import threading
@@ -37,6 +40,7 @@ from concurrent.futures import ThreadPoolExecutor
 from mcap.reader import make_reader
 
 PIECE = 64 << 10
+UPLOAD_PIECE = 256 << 10
 
 
 def labels_of(data):
@@ -78,43 +82,114 @@ class Server:
             self.proc.kill()
 
 
+RETRY_S = 0.02
+
+
+def read_head(f):
+    """Status and headers (lower-case names) of one HTTP/1.1 response."""
+    line = f.readline()
+    if not line:
+        raise ConnectionError("the server closed the connection")
+    status = int(line.split()[1])
+    headers = {}
+    while True:
+        h = f.readline()
+        if h in (b"\r\n", b"\n", b""):
+            return status, headers
+        k, _, v = h.decode("latin-1").partition(":")
+        headers[k.strip().lower()] = v.strip()
+
+
+def read_body(f, headers):
+    """The body, and whether it ended properly (chunked: its last chunk)."""
+    if "content-length" in headers:
+        n = int(headers["content-length"])
+        data = f.read(n)
+        return data, len(data) == n
+    out = []
+    while True:
+        size = f.readline()
+        if not size:
+            return b"".join(out), False
+        try:
+            n = int(size.strip(), 16)
+        except ValueError:
+            return b"".join(out), False
+        if n == 0:
+            f.readline()
+            return b"".join(out), True
+        piece = f.read(n + 2)
+        if len(piece) < n + 2:
+            return b"".join(out) + piece[:n], False
+        out.append(piece[:n])
+
+
 def post(server, body, timeout=600):
-    """One upload; returns status, answer bytes, latency, ttfb, upload end, 503s."""
+    """One upload, as curl sends large bodies: `Expect: 100-continue`, then the body in
+    64 KiB chunks while a second thread reads the answer. Returns status, answer bytes,
+    latency, time to the answer's first byte, the upload's end, and the 503s seen."""
     busy = 0
     while True:
-        conn = http.client.HTTPConnection(server.host, server.port, timeout=timeout)
         start = time.perf_counter()
-        upload_end = [None]
-
-        def pieces():
-            for i in range(0, len(body), PIECE):
-                yield body[i:i + PIECE]
-            upload_end[0] = time.perf_counter()
-
         try:
-            conn.request("POST", "/v1/label", body=pieces(), encode_chunked=True,
-                         headers={"Content-Type": "application/x-mcap"})
-            resp = conn.getresponse()
-            first = resp.read(1)
-            ttfb = time.perf_counter() - start
-            try:
-                rest = resp.read()
-            except http.client.IncompleteRead as e:
-                rest = e.partial
-            except (ConnectionError, http.client.HTTPException):
-                rest = b""
-            latency = time.perf_counter() - start
-        except (ConnectionError, http.client.HTTPException) as e:
-            conn.close()
-            return {"status": -1, "error": str(e), "data": b"", "latency": time.perf_counter() - start,
-                    "ttfb": None, "upload_end": upload_end[0], "start": start, "busy": busy}
-        conn.close()
-        if resp.status == 503:
+            sock = socket.create_connection((server.host, server.port), timeout=timeout)
+        except OSError as e:
+            return {"status": -1, "error": str(e), "data": b"", "latency": 0, "ttfb": None,
+                    "upload_end": None, "start": start, "busy": busy}
+        f = sock.makefile("rb")
+        sock.sendall(b"POST /v1/label HTTP/1.1\r\nHost: loopback\r\nContent-Type: application/x-mcap\r\n"
+                     b"Transfer-Encoding: chunked\r\nExpect: 100-continue\r\nConnection: close\r\n\r\n")
+        try:
+            status, headers = read_head(f)
+        except (OSError, ValueError, IndexError) as e:
+            sock.close()
+            return {"status": -1, "error": str(e), "data": b"", "latency": 0, "ttfb": None,
+                    "upload_end": None, "start": start, "busy": busy}
+        if status == 503:
+            read_body(f, headers)
+            sock.close()
             busy += 1
-            time.sleep(float(resp.getheader("Retry-After", "1")))
+            if "retry-after" not in headers:
+                return {"status": 503, "error": "503 without Retry-After", "data": b"", "latency": 0,
+                        "ttfb": None, "upload_end": None, "start": start, "busy": busy}
+            # Back off from 20 ms, doubling up to the header's 1 s (with jitter): a slot
+            # that frees is soon taken, and 64 waiting clients do not flood the server.
+            time.sleep(min(1.0, RETRY_S * 2 ** min(busy, 6)) * (0.5 + random.random()))
             continue
-        return {"status": resp.status, "data": first + rest, "latency": latency, "ttfb": ttfb,
-                "upload_end": upload_end[0], "start": start, "busy": busy}
+        if status != 100:
+            data, _ = read_body(f, headers)
+            sock.close()
+            return {"status": status, "data": data, "latency": time.perf_counter() - start,
+                    "ttfb": time.perf_counter() - start, "upload_end": None, "start": start, "busy": busy}
+        answer = {}
+
+        def reader():
+            try:
+                st, hd = read_head(f)
+                answer["ttfb"] = time.perf_counter() - start
+                data, complete = read_body(f, hd)
+                answer.update(status=st, data=data, complete=complete)
+            except (OSError, ValueError, IndexError) as e:
+                answer.update(status=-1, error=str(e), data=b"")
+            answer["latency"] = time.perf_counter() - start
+
+        t = threading.Thread(target=reader, name="answer")
+        t.start()
+        upload_end = None
+        try:
+            view = memoryview(body)
+            for i in range(0, len(body), UPLOAD_PIECE):
+                piece = view[i:i + UPLOAD_PIECE]
+                sock.sendmsg([b"%x\r\n" % len(piece), piece, b"\r\n"])
+            sock.sendall(b"0\r\n\r\n")
+            upload_end = time.perf_counter()
+        except OSError:
+            pass  # the server answered and stopped reading (a bad log): the answer says why
+        t.join(timeout)
+        sock.close()
+        return {"status": answer.get("status", -1), "data": answer.get("data", b""),
+                "error": answer.get("error"), "latency": answer.get("latency", 0),
+                "ttfb": answer.get("ttfb"), "upload_end": upload_end, "start": start, "busy": busy}
 
 
 def percentile(values, p):
@@ -129,8 +204,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--harl", default="target/release/harl")
     ap.add_argument("--dir", default="target/loadtest")
-    ap.add_argument("--frames", type=int, default=1000)
-    ap.add_argument("--scale", type=int, default=10)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000, 50000])
     ap.add_argument("--clients", type=int, nargs="+", default=[8, 64])
     ap.add_argument("--requests", type=int, default=48)
     ap.add_argument("--concurrent", type=int, default=os.cpu_count() or 2)
@@ -141,7 +215,7 @@ def main():
     problems = []
     results = []
 
-    for frames in [args.frames, args.frames * args.scale]:
+    for frames in args.sizes:
         logs = []
         for seed in (1, 2):
             path = os.path.join(args.dir, f"synth-{frames}-{seed}.mcap")
@@ -175,9 +249,12 @@ def main():
                 r["kind"], r["path"] = kind, path
                 return r
 
+            cpu0 = os.times()
             with ThreadPoolExecutor(max_workers=clients) as pool:
                 answers = list(pool.map(run, jobs))
             wall = time.perf_counter() - t0
+            cpu1 = os.times()
+            client_cpu = (cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)
             peak = server.peak_mib()
             server.stop()
 
@@ -226,6 +303,7 @@ def main():
                 "status": dict(sorted({str(s): sum(1 for a in answers if a["status"] == s)
                                        for s in {a["status"] for a in answers}}.items())),
                 "server_peak_mib": peak,
+                "client_cpu_s": client_cpu,
                 "wall_s": wall,
             }
             results.append(row)

@@ -74,6 +74,19 @@ enum Command {
     Serve(ServeArgs),
     /// Label every recording that lands under SRC into DST, once each.
     Watch(WatchArgs),
+    /// Measure c_t and the reward of a labelled simulator log against the simulator's truth.
+    Quality {
+        /// The simulator's log (`harl simulate`), with /sim/actors and /sim/episode.
+        sim: PathBuf,
+        /// `harl label`'s output for it (may be the same file's labelled copy).
+        labelled: PathBuf,
+        /// A TOML file: `[quality]` defines "needs yielding", `[topics] reward` the labels.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Also write the figures, per setting and per episode, as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 #[derive(clap::Args)]
@@ -571,6 +584,27 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Command::Simulate(args) => Ok(simulate(args)?),
         Command::Serve(args) => Ok(serve(args)?),
         Command::Watch(args) => Ok(watch(args)?),
+        Command::Quality {
+            sim,
+            labelled,
+            config,
+            json,
+        } => {
+            let config = match &config {
+                Some(path) => Config::from_file(path).map_err(Error::from)?,
+                None => Config::default(),
+            };
+            let q = harl::quality::measure(&sim, &labelled, &config, &config.quality)?;
+            print!("{}", q.to_table());
+            if let Some(path) = json {
+                let text = format!("{}\n", q.to_json(&config.quality));
+                std::fs::write(&path, text).map_err(|e| Error::Write {
+                    file: path.display().to_string(),
+                    message: e.to_string(),
+                })?;
+            }
+            Ok(())
+        }
     }
 }
 
