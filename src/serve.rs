@@ -8,8 +8,9 @@
 //! MCAP footer (no reader takes it for a whole log).
 //!
 //! Also `GET /healthz`, `/readyz`, `/metrics` (Prometheus text), `/v1/config`. At most
-//! `max_concurrent` labelling requests run; more get 503 with `Retry-After` at once
-//! (a client sending `Expect: 100-continue` gets it before uploading anything).
+//! `max_concurrent` labelling requests run and at most `queue` more wait for a slot;
+//! past both, 503 with `Retry-After` at once (a client sending `Expect: 100-continue`
+//! gets it before uploading anything).
 //! SIGTERM or SIGINT stops accepting, lets in-flight requests finish within the drain
 //! deadline, then exits.
 
@@ -56,8 +57,10 @@ pub struct ServeOptions {
     pub config: Config,
     /// Where maps come from (a model is loaded once and shared).
     pub source: Source,
-    /// Labelling requests at once; more get 503.
+    /// Labelling requests at once.
     pub max_concurrent: usize,
+    /// Requests that may wait for a free slot; more get 503.
+    pub queue: usize,
     /// Largest request body.
     pub max_body_bytes: u64,
     /// A request whose body sends nothing for this long is dropped (408).
@@ -189,6 +192,8 @@ struct AppState {
     source: Source,
     permits: Arc<Semaphore>,
     max_concurrent: usize,
+    queue: usize,
+    waiting: std::sync::atomic::AtomicUsize,
     max_body_bytes: u64,
     idle_timeout: Duration,
     draining: AtomicBool,
@@ -407,7 +412,22 @@ async fn label(
     body: Body,
 ) -> Response {
     let started = Instant::now();
-    let Ok(permit) = s.permits.clone().try_acquire_owned() else {
+    // A free slot, or a place among the `queue` requests that wait for one (bounded:
+    // past both, 503 at once). A waiting client that sent `Expect: 100-continue` has
+    // uploaded nothing yet: its body is first read once it runs.
+    let permit = match s.permits.clone().try_acquire_owned() {
+        Ok(p) => Some(p),
+        Err(_) if s.waiting.fetch_add(1, Ordering::AcqRel) < s.queue => {
+            let p = s.permits.clone().acquire_owned().await.ok();
+            s.waiting.fetch_sub(1, Ordering::AcqRel);
+            p
+        }
+        Err(_) => {
+            s.waiting.fetch_sub(1, Ordering::AcqRel);
+            None
+        }
+    };
+    let Some(permit) = permit else {
         // A client waiting for `100 Continue` has sent nothing: reading the body would
         // ask it to upload, only to drop the upload.
         let waits = headers
@@ -424,8 +444,8 @@ async fn label(
                 (header::CONTENT_TYPE, "text/plain; charset=utf-8"),
             ],
             format!(
-                "busy: {} labelling requests in flight; retry later\n",
-                s.max_concurrent
+                "busy: {} labelling requests in flight and {} waiting; retry later\n",
+                s.max_concurrent, s.queue
             ),
         )
             .into_response();
@@ -697,6 +717,7 @@ pub fn run(options: ServeOptions) -> Result<(), Error> {
         config,
         source,
         max_concurrent,
+        queue,
         max_body_bytes,
         idle_timeout,
         drain_timeout,
@@ -715,6 +736,8 @@ pub fn run(options: ServeOptions) -> Result<(), Error> {
         source,
         permits: Arc::new(Semaphore::new(max_concurrent)),
         max_concurrent,
+        queue,
+        waiting: std::sync::atomic::AtomicUsize::new(0),
         max_body_bytes,
         idle_timeout,
         draining: AtomicBool::new(false),

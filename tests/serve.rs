@@ -247,8 +247,8 @@ fn a_bad_log_gets_422_with_the_reason_in_one_line() {
 }
 
 #[test]
-fn past_the_limit_requests_get_503_at_once() {
-    let server = Server::start(&["--max-concurrent", "1"]);
+fn past_the_limit_and_the_queue_requests_get_503_at_once() {
+    let server = Server::start(&["--max-concurrent", "1", "--queue", "1"]);
     let log = std::fs::read(fixture("crossing.mcap")).unwrap();
     // The first request holds the only slot: its upload is left unfinished.
     let mut first = server.connect();
@@ -257,22 +257,44 @@ fn past_the_limit_requests_get_503_at_once() {
         .unwrap();
     chunk(&mut first, &log[..log.len() / 2]);
     std::thread::sleep(Duration::from_millis(300));
+    // The second waits for the slot (the queue holds one)...
+    let port = server.port;
+    let second_log = log.clone();
+    let second = std::thread::Builder::new()
+        .name("second".into())
+        .spawn(move || {
+            let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
+            s.write_all(request_head("/v1/label").as_bytes()).unwrap();
+            for piece in second_log.chunks(64 << 10) {
+                chunk(&mut s, piece);
+            }
+            end(&mut s);
+            response(&mut s)
+        })
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    // ...and the third finds both taken: 503 at once, not after a wait.
     let started = Instant::now();
     let (status, headers, body, _) = post(&server, "/v1/label", &log);
     assert_eq!(status, 503, "{}", String::from_utf8_lossy(&body));
-    assert!(
-        started.elapsed() < Duration::from_secs(5),
-        "503 at once, not after a queue"
-    );
+    assert!(started.elapsed() < Duration::from_secs(5), "503 at once");
     assert!(headers.iter().any(|h| h.0 == "retry-after"), "{headers:?}");
     chunk(&mut first, &log[log.len() / 2..]);
     end(&mut first);
     let (status, _, body, _) = response(&mut first);
     assert_eq!(status, 200);
     assert_eq!(label_messages(&body).len(), 80);
+    let (status, _, body, _) = second.join().unwrap();
+    assert_eq!(status, 200, "the queued request ran once the slot was free");
+    assert_eq!(label_messages(&body).len(), 80);
     let (_, metrics) = get(&server, "/metrics");
     assert!(
         metrics.contains("harl_requests_total{status=\"503\"} 1"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("harl_requests_total{status=\"200\"} 2"),
         "{metrics}"
     );
 }

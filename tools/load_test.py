@@ -10,7 +10,8 @@ each number of CLIENTS threads: valid logs, malformed bodies (random bytes) and 
 logs (the first half of a valid one) mixed in, every body sent in 64 KiB pieces with
 chunked transfer encoding (256 KiB chunks) after `Expect: 100-continue` (as curl sends
 large bodies: a refused request costs no upload). A 503 (which must carry Retry-After)
-is retried with backoff from 20 ms doubling to the header's 1 s, jittered.
+is retried with backoff from 20 ms doubling to 250 ms, jittered (the header's 1 s
+would leave the server idle while requests wait).
 Printed per run:
 - throughput (frames of valid requests over the run's wall time) against `harl label`
   of the same valid logs from disk, N processes at a time, on the same machine;
@@ -152,9 +153,10 @@ def post(server, body, timeout=600):
             if "retry-after" not in headers:
                 return {"status": 503, "error": "503 without Retry-After", "data": b"", "latency": 0,
                         "ttfb": None, "upload_end": None, "start": start, "busy": busy}
-            # Back off from 20 ms, doubling up to the header's 1 s (with jitter): a slot
-            # that frees is soon taken, and 64 waiting clients do not flood the server.
-            time.sleep(min(1.0, RETRY_S * 2 ** min(busy, 6)) * (0.5 + random.random()))
+            # Back off from 20 ms, doubling up to 250 ms (with jitter), not the header's
+            # 1 s: a slot that frees is soon taken, and 64 waiting clients do not flood
+            # the server.
+            time.sleep(min(0.25, RETRY_S * 2 ** min(busy, 4)) * (0.5 + random.random()))
             continue
         if status != 100:
             data, _ = read_body(f, headers)

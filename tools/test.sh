@@ -5,7 +5,8 @@
 #      (full and sidecar) and comparing every label with the Python peer; the label
 #      channel as a ROS 2 message decoded by mcap-ros2-support and rosbags; the
 #      verbatim chunk copy on logs of every chunk layout, read back by the Python and
-#      the TypeScript (@mcap/core, installed by npm) readers;
+#      the TypeScript (@mcap/core, installed by npm) readers; `harl quality` against
+#      an independent recount from the simulator's logs;
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
 #   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
 #      unit tests and the integration tests on the fixture logs; the trainer's crate.
@@ -34,6 +35,7 @@ for log in crossing variants; do
   python3 tests/python/check_ros2_output.py "$out/$log.mcap" "$out/$log.cdr.mcap"
 done
 python3 tests/python/check_verbatim.py "$harl"
+python3 tests/python/check_quality.py "$harl"
 
 for log in crossing variants; do
   "$harl" label "fixtures/$log.mcap" -o "$out/$log.model.mcap" --quiet \

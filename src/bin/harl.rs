@@ -135,9 +135,13 @@ struct ServeArgs {
     /// The onnxruntime shared library (as for `harl label`).
     #[arg(long)]
     ort_lib: Option<PathBuf>,
-    /// Labelling requests at once; more get 503 with Retry-After (default: the cores).
+    /// Labelling requests at once (default: the cores).
     #[arg(long)]
     max_concurrent: Option<usize>,
+    /// Requests that may wait for a free slot (default: as many as --max-concurrent);
+    /// past those, 503 with Retry-After at once.
+    #[arg(long)]
+    queue: Option<usize>,
     /// Largest request body, MiB.
     #[arg(long, default_value_t = 65_536)]
     max_body_mib: u64,
@@ -395,6 +399,7 @@ fn serve(args: ServeArgs) -> Result<(), Error> {
     };
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     let max_concurrent = args.max_concurrent.unwrap_or(cores);
+    let queue = args.queue.unwrap_or(max_concurrent);
     if max_concurrent == 0 {
         return Err(Error::Usage("--max-concurrent must be at least 1".into()));
     }
@@ -428,12 +433,13 @@ fn serve(args: ServeArgs) -> Result<(), Error> {
         config,
         source,
         max_concurrent,
+        queue,
         max_body_bytes: args.max_body_mib.saturating_mul(1 << 20),
         idle_timeout: std::time::Duration::from_secs_f64(args.idle_timeout_s),
         drain_timeout: std::time::Duration::from_secs_f64(args.drain_timeout_s),
         on_ready: Box::new(move |addr| {
             eprintln!(
-                "harl serve: listening on http://{addr} (at most {max_concurrent} requests at once)"
+                "harl serve: listening on http://{addr} (at most {max_concurrent} requests at once, {queue} waiting)"
             );
         }),
     })
