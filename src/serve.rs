@@ -59,7 +59,7 @@ pub struct ServeOptions {
     pub source: Source,
     /// Labelling requests at once.
     pub max_concurrent: usize,
-    /// Requests that may wait for a free slot; more get 503.
+    /// Requests that may wait for a free slot (0: none); more get 503.
     pub queue: usize,
     /// Largest request body.
     pub max_body_bytes: u64,

@@ -552,3 +552,26 @@ fn a_failure_after_the_answer_began_cuts_it_before_the_footer() {
     assert_eq!(out.status.code(), Some(3));
     assert!(!out.stdout.ends_with(b"\x89MCAP0\r\n"));
 }
+
+#[test]
+fn by_default_nothing_waits_past_the_limit() {
+    let server = Server::start(&["--max-concurrent", "1"]);
+    let log = std::fs::read(fixture("crossing.mcap")).unwrap();
+    let mut first = server.connect();
+    first
+        .write_all(request_head("/v1/label").as_bytes())
+        .unwrap();
+    chunk(&mut first, &log[..log.len() / 2]);
+    std::thread::sleep(Duration::from_millis(300));
+    let started = Instant::now();
+    let (status, headers, _, _) = post(&server, "/v1/label", &log);
+    assert_eq!(status, 503);
+    assert!(started.elapsed() < Duration::from_secs(5));
+    assert!(
+        headers.iter().any(|h| h.0 == "retry-after" && h.1 == "1"),
+        "{headers:?}"
+    );
+    chunk(&mut first, &log[log.len() / 2..]);
+    end(&mut first);
+    assert_eq!(response(&mut first).0, 200);
+}

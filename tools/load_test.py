@@ -3,9 +3,11 @@
 
     python3 tools/load_test.py [--harl target/release/harl] [--dir target/loadtest]
         [--sizes 1000 10000 50000] [--clients 8 64] [--requests 48] [--concurrent N]
+        [--queue Q]
 
 For each log size (frames per log, logs made by `harl synth`), a fresh
-server (`harl serve --listen 127.0.0.1:0 --max-concurrent N`) takes REQUESTS uploads from
+server (`harl serve --listen 127.0.0.1:0 --max-concurrent N --queue Q`, Q = N unless
+given) takes REQUESTS uploads from
 each number of CLIENTS threads: valid logs, malformed bodies (random bytes) and truncated
 logs (the first half of a valid one) mixed in, every body sent in 64 KiB pieces with
 chunked transfer encoding (256 KiB chunks) after `Expect: 100-continue` (as curl sends
@@ -56,10 +58,10 @@ def has_footer(data):
 
 
 class Server:
-    def __init__(self, harl, concurrent):
+    def __init__(self, harl, concurrent, queue=0):
         self.proc = subprocess.Popen(
             [harl, "serve", "--listen", "127.0.0.1:0", "--max-concurrent", str(concurrent),
-             "--idle-timeout-s", "30"],
+             "--queue", str(queue), "--idle-timeout-s", "30"],
             stderr=subprocess.PIPE, text=True)
         line = self.proc.stderr.readline()
         m = re.search(r"http://([\d.]+):(\d+)", line)
@@ -210,7 +212,11 @@ def main():
     ap.add_argument("--clients", type=int, nargs="+", default=[8, 64])
     ap.add_argument("--requests", type=int, default=48)
     ap.add_argument("--concurrent", type=int, default=os.cpu_count() or 2)
+    ap.add_argument("--queue", type=int, default=None,
+                    help="the server's --queue (default: as many as --concurrent)")
     args = ap.parse_args()
+    if args.queue is None:
+        args.queue = args.concurrent
     os.makedirs(args.dir, exist_ok=True)
     harl = os.path.abspath(args.harl)
     rng = random.Random(7)
@@ -241,7 +247,7 @@ def main():
                 kind = "valid" if i % 6 not in (4, 5) else ("truncated" if i % 6 == 4 else "malformed")
                 jobs.append((kind, valid[i % len(valid)]))
             rng.shuffle(jobs)
-            server = Server(harl, args.concurrent)
+            server = Server(harl, args.concurrent, args.queue)
             t0 = time.perf_counter()
 
             def run(job):

@@ -138,10 +138,10 @@ struct ServeArgs {
     /// Labelling requests at once (default: the cores).
     #[arg(long)]
     max_concurrent: Option<usize>,
-    /// Requests that may wait for a free slot (default: as many as --max-concurrent);
-    /// past those, 503 with Retry-After at once.
-    #[arg(long)]
-    queue: Option<usize>,
+    /// Requests that may wait for a free slot beyond --max-concurrent (default 0: a
+    /// request past the limit gets 503 with Retry-After at once).
+    #[arg(long, default_value_t = 0)]
+    queue: usize,
     /// Largest request body, MiB.
     #[arg(long, default_value_t = 65_536)]
     max_body_mib: u64,
@@ -399,7 +399,7 @@ fn serve(args: ServeArgs) -> Result<(), Error> {
     };
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     let max_concurrent = args.max_concurrent.unwrap_or(cores);
-    let queue = args.queue.unwrap_or(max_concurrent);
+    let queue = args.queue;
     if max_concurrent == 0 {
         return Err(Error::Usage("--max-concurrent must be at least 1".into()));
     }
