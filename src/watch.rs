@@ -10,7 +10,6 @@
 //! failed is one JSON line on stdout; a failed one is tried again only once it changes.
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
@@ -87,49 +86,10 @@ fn list(dir: &Path, out: &mut Vec<(PathBuf, u64, SystemTime)>) {
 /// The `harl` metadata record of a finished log, read through its summary (bounded:
 /// the footer, the summary section, one record), or None.
 pub fn harl_metadata(path: &Path) -> Option<BTreeMap<String, String>> {
-    const TAIL: u64 = 1 + 8 + 8 + 8 + 4 + 8;
     let mut f = std::fs::File::open(path).ok()?;
-    let len = f.seek(SeekFrom::End(0)).ok()?;
-    if len < 8 + TAIL {
-        return None;
-    }
-    f.seek(SeekFrom::Start(len - TAIL)).ok()?;
-    let mut tail = [0u8; TAIL as usize];
-    f.read_exact(&mut tail).ok()?;
-    if tail[0] != crate::mcap_io::records::op::FOOTER
-        || &tail[29..] != crate::mcap_io::records::MAGIC
-    {
-        return None;
-    }
-    let start = u64::from_le_bytes(tail[9..17].try_into().ok()?);
-    let end = len - TAIL;
-    if start == 0 || start >= end || end - start > 64 << 20 {
-        return None;
-    }
-    f.seek(SeekFrom::Start(start)).ok()?;
-    let mut summary = vec![0u8; (end - start) as usize];
-    f.read_exact(&mut summary).ok()?;
-    let mut rest = summary.as_slice();
-    while rest.len() >= 9 {
-        let opcode = rest[0];
-        let n = usize::try_from(u64::from_le_bytes(rest[1..9].try_into().ok()?)).ok()?;
-        let body = rest.get(9..9 + n)?;
-        if let Ok(mcap::records::Record::MetadataIndex(ix)) = mcap::parse_record(opcode, body)
-            && ix.name == "harl"
-            && ix.length <= 16 << 20
-            && ix.offset + ix.length <= len
-        {
-            f.seek(SeekFrom::Start(ix.offset)).ok()?;
-            let mut rec = vec![0u8; ix.length as usize];
-            f.read_exact(&mut rec).ok()?;
-            let body = rec.get(9..)?;
-            if let Ok(mcap::records::Record::Metadata(m)) = mcap::parse_record(rec[0], body) {
-                return Some(m.metadata);
-            }
-        }
-        rest = &rest[9 + n..];
-    }
-    None
+    let summary = crate::mcap_io::summary::read_summary(&mut f).ok()??;
+    let (_, offset, length) = summary.metadata_indexes.iter().find(|m| m.0 == "harl")?;
+    crate::mcap_io::summary::read_metadata(&mut f, *offset, *length).ok()?
 }
 
 /// Whether `output` is a finished labelling of the file named `input` with `config`.

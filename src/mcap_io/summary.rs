@@ -21,6 +21,8 @@ pub struct Summary {
     pub message_counts: BTreeMap<u16, u64>,
     /// First and last message log_time, ns.
     pub time_range: Option<(u64, u64)>,
+    /// Metadata records: name, offset and length of the record.
+    pub metadata_indexes: Vec<(String, u64, u64)>,
 }
 
 impl Summary {
@@ -55,6 +57,29 @@ pub fn read_summary<F: Read + Seek>(file: &mut F) -> std::io::Result<Option<Summ
     let summary = read_at_end(file, len);
     file.seek(SeekFrom::Start(0))?;
     Ok(summary.ok().flatten())
+}
+
+/// The key-value pairs of the metadata record at `offset` (`length` bytes, as its index
+/// says), or `Ok(None)` when the bytes there are not one.
+pub fn read_metadata<F: Read + Seek>(
+    file: &mut F,
+    offset: u64,
+    length: u64,
+) -> std::io::Result<Option<BTreeMap<String, String>>> {
+    if !(9..=SUMMARY_LIMIT).contains(&length) {
+        return Ok(None);
+    }
+    file.seek(SeekFrom::Start(offset))?;
+    let mut record = vec![0u8; length as usize];
+    file.read_exact(&mut record)?;
+    let body = &record[9..];
+    if super::lengths::check(record[0], body).is_err() {
+        return Ok(None);
+    }
+    Ok(match mcap::parse_record(record[0], body) {
+        Ok(Record::Metadata(m)) => Some(m.metadata),
+        _ => None,
+    })
 }
 
 fn read_at_end<F: Read + Seek>(file: &mut F, len: u64) -> std::io::Result<Option<Summary>> {
@@ -96,6 +121,9 @@ fn read_at_end<F: Read + Seek>(file: &mut F, len: u64) -> std::io::Result<Option
         match mcap::parse_record(opcode, body) {
             Ok(Record::Channel(c)) => {
                 out.topics.insert(c.id, c.topic);
+            }
+            Ok(Record::MetadataIndex(m)) => {
+                out.metadata_indexes.push((m.name, m.offset, m.length));
             }
             Ok(Record::Statistics(s)) => {
                 out.message_counts = s.channel_message_counts;
