@@ -361,24 +361,9 @@ fn open_chunk(
     let mut items = Vec::new();
     let mut messages = Vec::new();
     let mut defs = Vec::new();
-    let mut pos = 0usize;
     let mut in_summary = false;
-    while pos < records.len() {
-        let rest = &records[pos..];
-        if rest.len() < 9 {
-            return Err(format!(
-                "a record header at byte {pos} of its records, found {} bytes",
-                rest.len()
-            ));
-        }
-        let opcode = rest[0];
-        let len = u64::from_le_bytes(rest[1..9].try_into().unwrap_or_default());
-        let body = usize::try_from(len)
-            .ok()
-            .and_then(|n| rest.get(9..9usize.checked_add(n)?))
-            .ok_or_else(|| {
-                format!("a record of {len} bytes at byte {pos} of its records, which end first")
-            })?;
+    for walked in super::records::walk(records) {
+        let (pos, opcode, _, body) = walked?;
         let record = super::lengths::check(opcode, body)
             .and_then(|()| mcap::parse_record(opcode, body).map_err(|e| e.to_string()))
             .map_err(|e| {
@@ -404,7 +389,6 @@ fn open_chunk(
                 ));
             }
         }
-        pos += 9 + body.len();
     }
     let info = super::records::ChunkInfo {
         message_start_time: header.message_start_time,

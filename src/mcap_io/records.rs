@@ -372,3 +372,68 @@ pub fn footer_head(summary_start: u64, summary_offset_start: u64) -> Vec<u8> {
     out.extend_from_slice(&summary_offset_start.to_le_bytes());
     out
 }
+
+/// The records of a run of them (a chunk's records): each as (offset, opcode, the whole
+/// record, its content); an error names the offset where a record header or content
+/// runs past the end. Stops after the first error.
+pub fn walk(bytes: &[u8]) -> Walk<'_> {
+    Walk { bytes, pos: 0 }
+}
+
+/// See [`walk`].
+pub struct Walk<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Iterator for Walk<'a> {
+    type Item = Result<(usize, u8, &'a [u8], &'a [u8]), String>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        let pos = self.pos;
+        let rest = self.bytes.get(pos..).filter(|r| !r.is_empty())?;
+        self.pos = self.bytes.len();
+        if rest.len() < 9 {
+            return Some(Err(format!(
+                "a record header at byte {pos} of its records, found {} bytes",
+                rest.len()
+            )));
+        }
+        let len = u64::from_le_bytes(rest[1..9].try_into().unwrap_or_default());
+        let Some(record) = usize::try_from(len)
+            .ok()
+            .and_then(|n| rest.get(..9usize.checked_add(n)?))
+        else {
+            return Some(Err(format!(
+                "a record of {len} bytes at byte {pos} of its records, which end first"
+            )));
+        };
+        self.pos = pos + record.len();
+        Some(Ok((pos, rest[0], record, &record[9..])))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_walk_and_stop_at_what_runs_past_the_end() {
+        let a = metadata("a", &BTreeMap::new());
+        let b = data_end(7);
+        let mut run = [a.clone(), b.clone()].concat();
+        let got: Vec<_> = walk(&run).collect::<Result<_, _>>().expect("two records");
+        assert_eq!(got.len(), 2);
+        assert_eq!((got[0].0, got[0].1, got[0].2), (0, op::METADATA, &a[..]));
+        assert_eq!(
+            (got[1].0, got[1].1, got[1].3),
+            (a.len(), op::DATA_END, &7u32.to_le_bytes()[..])
+        );
+        run.pop();
+        let last = walk(&run).last().expect("an item");
+        assert!(last.unwrap_err().contains(&format!("at byte {}", a.len())));
+        let short = [op::HEADER, 1, 0];
+        assert!(walk(&short).next().expect("one").is_err());
+        assert_eq!(walk(&[]).count(), 0);
+    }
+}

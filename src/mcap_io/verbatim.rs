@@ -40,21 +40,25 @@ struct Builder {
 }
 
 impl Builder {
+    /// One whole record; a message's (channel, log time) goes into the index.
+    fn push(&mut self, record: &[u8], message: Option<(u16, u64)>) {
+        if let Some((channel, t)) = message {
+            let offset = self.records.len() as u64;
+            self.index.entry(channel).or_default().push((t, offset));
+            self.times = Some(self.times.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+        }
+        self.records.extend_from_slice(record);
+    }
+
     fn message(&mut self, header: &MessageHeader, data: &[u8]) {
-        let offset = self.records.len() as u64;
-        self.records.extend_from_slice(&records::message(
+        let record = records::message(
             header.channel_id,
             header.sequence,
             header.log_time,
             header.publish_time,
             data,
-        ));
-        self.index
-            .entry(header.channel_id)
-            .or_default()
-            .push((header.log_time, offset));
-        let t = header.log_time;
-        self.times = Some(self.times.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+        );
+        self.push(&record, Some((header.channel_id, header.log_time)));
     }
 }
 
@@ -250,38 +254,18 @@ impl<W: Write> VerbatimWriter<W> {
         let mut r = Vec::new();
         super::reader::decompress(&chunk.info.compression, compressed, size, &mut r)
             .map_err(bad)?;
-        let mut pos = 0usize;
-        while pos + 9 <= r.len() {
-            let opcode = r[pos];
-            let len = u64::from_le_bytes(r[pos + 1..pos + 9].try_into().unwrap_or_default());
-            let end = usize::try_from(len)
-                .ok()
-                .and_then(|n| (pos + 9).checked_add(n))
-                .filter(|&e| e <= r.len())
-                .ok_or_else(|| bad(format!("chunk record at byte {pos} runs past its chunk")))?;
-            let body = &r[pos + 9..end];
+        for walked in records::walk(&r) {
+            let (_, opcode, record, body) = walked.map_err(bad)?;
             let id = body.get(..2).map(|b| u16::from_le_bytes([b[0], b[1]]));
-            let keep = match opcode {
-                op::CHANNEL | op::MESSAGE => id.is_some_and(|id| !dropped.contains(&id)),
-                _ => true,
-            };
-            if keep {
-                if opcode == op::MESSAGE && body.len() >= 22 {
+            match (opcode, id) {
+                (op::CHANNEL | op::MESSAGE, Some(id)) if dropped.contains(&id) => {}
+                (op::MESSAGE, Some(channel)) if body.len() >= 22 => {
                     let t = u64::from_le_bytes(body[6..14].try_into().unwrap_or_default());
-                    let channel = id.unwrap_or_default();
                     self.count(channel, t);
-                    let offset = self.builder.records.len() as u64;
-                    self.builder
-                        .index
-                        .entry(channel)
-                        .or_default()
-                        .push((t, offset));
-                    let b = &mut self.builder;
-                    b.times = Some(b.times.map_or((t, t), |(a, z)| (a.min(t), z.max(t))));
+                    self.builder.push(record, Some((channel, t)));
                 }
-                self.builder.records.extend_from_slice(&r[pos..end]);
+                _ => self.builder.push(record, None),
             }
-            pos = end;
         }
         self.close_chunk()?;
         self.rewritten_chunks += 1;
