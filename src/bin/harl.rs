@@ -101,28 +101,16 @@ struct WatchArgs {
     /// Label what is there (once it stops growing) and exit.
     #[arg(long)]
     once: bool,
-    /// A TOML file overriding any default (see `harl config`).
-    #[arg(long)]
-    config: Option<PathBuf>,
-    /// A ResNet18-UNet in ONNX, loaded once (as for `harl label`).
-    #[arg(long)]
-    model: Option<PathBuf>,
-    /// The inference engine for --model.
-    #[arg(long, value_enum, default_value = "auto")]
-    engine: harl::segment::engine::EngineKind,
-    /// The onnxruntime shared library.
-    #[arg(long)]
-    ort_lib: Option<PathBuf>,
+    #[command(flatten)]
+    setup: Setup,
     /// Threads for compression and inference (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
 }
 
+/// The configuration and model of a long-running command (`serve`, `watch`).
 #[derive(clap::Args)]
-struct ServeArgs {
-    /// Address to listen on (port 0: any free port, printed on stderr).
-    #[arg(long, default_value = "127.0.0.1:8080")]
-    listen: std::net::SocketAddr,
+struct Setup {
     /// A TOML file overriding any default (see `harl config`).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -135,6 +123,41 @@ struct ServeArgs {
     /// The onnxruntime shared library (as for `harl label`).
     #[arg(long)]
     ort_lib: Option<PathBuf>,
+}
+
+impl Setup {
+    /// The configuration and the source of maps (the model loaded, `workers` threads),
+    /// with the engine chosen.
+    fn load(
+        &self,
+        workers: usize,
+    ) -> Result<(Config, harl::segment::Source, Option<String>), Error> {
+        let config = match &self.config {
+            Some(path) => Config::from_file(path)?,
+            None => Config::default(),
+        };
+        let Some(path) = &self.model else {
+            return Ok((config, harl::segment::Source::GroundTruth, None));
+        };
+        let (source, choice) = load_model(
+            path,
+            self.engine,
+            self.ort_lib.as_deref(),
+            &config,
+            workers,
+            false,
+        )?;
+        Ok((config, source, Some(choice)))
+    }
+}
+
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// Address to listen on (port 0: any free port, printed on stderr).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    listen: std::net::SocketAddr,
+    #[command(flatten)]
+    setup: Setup,
     /// Labelling requests at once (default: the cores).
     #[arg(long)]
     max_concurrent: Option<usize>,
@@ -393,10 +416,6 @@ fn load_model(
 }
 
 fn serve(args: ServeArgs) -> Result<(), Error> {
-    let config = match &args.config {
-        Some(path) => Config::from_file(path)?,
-        None => Config::default(),
-    };
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     let max_concurrent = args.max_concurrent.unwrap_or(cores);
     let queue = args.queue;
@@ -413,21 +432,10 @@ fn serve(args: ServeArgs) -> Result<(), Error> {
             )));
         }
     }
-    let source = match &args.model {
-        None => harl::segment::Source::GroundTruth,
-        Some(path) => {
-            let (source, choice) = load_model(
-                path,
-                args.engine,
-                args.ort_lib.as_deref(),
-                &config,
-                1,
-                false,
-            )?;
-            eprintln!("harl serve: model {} loaded ({choice})", path.display());
-            source
-        }
-    };
+    let (config, source, choice) = args.setup.load(1)?;
+    if let (Some(path), Some(choice)) = (&args.setup.model, choice) {
+        eprintln!("harl serve: model {} loaded ({choice})", path.display());
+    }
     harl::serve::run(harl::serve::ServeOptions {
         listen: args.listen,
         config,
@@ -446,10 +454,6 @@ fn serve(args: ServeArgs) -> Result<(), Error> {
 }
 
 fn watch(args: WatchArgs) -> Result<(), Error> {
-    let config = match &args.config {
-        Some(path) => Config::from_file(path)?,
-        None => Config::default(),
-    };
     if !(args.interval.is_finite() && args.interval > 0.0) {
         return Err(Error::Usage(format!(
             "--interval must be a positive number of seconds, found {}",
@@ -461,20 +465,7 @@ fn watch(args: WatchArgs) -> Result<(), Error> {
         Some(n) => n,
         None => std::thread::available_parallelism().map_or(1, usize::from),
     };
-    let source = match &args.model {
-        None => harl::segment::Source::GroundTruth,
-        Some(path) => {
-            load_model(
-                path,
-                args.engine,
-                args.ort_lib.as_deref(),
-                &config,
-                threads,
-                false,
-            )?
-            .0
-        }
-    };
+    let (config, source, _) = args.setup.load(threads)?;
     harl::watch::run(harl::watch::WatchOptions {
         src: args.src,
         dst: args.dst,

@@ -136,6 +136,18 @@ impl<W: Write + Seek> LogWriter<W> {
         self.specs.iter().any(|(_, s)| s.topic == topic)
     }
 
+    /// Notes an input channel's id: taken, or (on one of harl's output topics, a log
+    /// labelled before) dropped with its messages. Whether it is copied.
+    fn admit_channel(&mut self, id: u16, topic: &str) -> bool {
+        if self.is_output_topic(topic) {
+            tracing::info!("dropping the input's earlier labels on {topic}");
+            self.dropped.insert(id);
+            return false;
+        }
+        self.channel_ids.insert(id);
+        true
+    }
+
     /// Copies one input record (nothing in sidecar mode but the header's presence).
     pub fn copy(&mut self, item: &Item) -> Result<(), McapError> {
         if self.verbatim.is_some() {
@@ -168,12 +180,9 @@ impl<W: Write + Seek> LogWriter<W> {
                 message_encoding,
                 metadata,
             } => {
-                if self.is_output_topic(topic) {
-                    tracing::info!("dropping the input's earlier labels on {topic}");
-                    self.dropped.insert(*id);
+                if !self.admit_channel(*id, topic) {
                     return Ok(());
                 }
-                self.channel_ids.insert(*id);
                 self.open("")?.add_channel_with_id(
                     *id,
                     *schema_id,
@@ -274,14 +283,10 @@ impl<W: Write + Seek> LogWriter<W> {
                 message_encoding,
                 metadata,
             } => {
-                if self.is_output_topic(topic) {
-                    tracing::info!("dropping the input's earlier labels on {topic}");
-                    self.dropped.insert(*id);
-                } else {
-                    self.channel_ids.insert(*id);
-                    if let Some(w) = self.verbatim.as_mut() {
-                        w.channel(*id, *schema_id, topic, message_encoding, metadata, in_chunk)?;
-                    }
+                if self.admit_channel(*id, topic)
+                    && let Some(w) = self.verbatim.as_mut()
+                {
+                    w.channel(*id, *schema_id, topic, message_encoding, metadata, in_chunk)?;
                 }
             }
             _ => {}
