@@ -140,6 +140,23 @@ fn post(server: &Server, path: &str, body: &[u8]) -> (u16, Vec<(String, String)>
     response(&mut s)
 }
 
+/// Starts a POST and sends the first half of `log`: the request holds a slot, its
+/// upload unfinished.
+fn half_sent(server: &Server, log: &[u8]) -> TcpStream {
+    let mut s = server.connect();
+    s.write_all(request_head("/v1/label").as_bytes()).unwrap();
+    chunk(&mut s, &log[..log.len() / 2]);
+    std::thread::sleep(Duration::from_millis(300));
+    s
+}
+
+/// Sends the rest of a [`half_sent`] upload; the response.
+fn finish(mut s: TcpStream, log: &[u8]) -> (u16, Vec<(String, String)>, Vec<u8>, bool) {
+    chunk(&mut s, &log[log.len() / 2..]);
+    end(&mut s);
+    response(&mut s)
+}
+
 fn get(server: &Server, path: &str) -> (u16, String) {
     let mut s = server.connect();
     write!(
@@ -251,12 +268,7 @@ fn past_the_limit_and_the_queue_requests_get_503_at_once() {
     let server = Server::start(&["--max-concurrent", "1", "--queue", "1"]);
     let log = std::fs::read(fixture("crossing.mcap")).unwrap();
     // The first request holds the only slot: its upload is left unfinished.
-    let mut first = server.connect();
-    first
-        .write_all(request_head("/v1/label").as_bytes())
-        .unwrap();
-    chunk(&mut first, &log[..log.len() / 2]);
-    std::thread::sleep(Duration::from_millis(300));
+    let first = half_sent(&server, &log);
     // The second waits for the slot (the queue holds one)...
     let port = server.port;
     let second_log = log.clone();
@@ -280,9 +292,7 @@ fn past_the_limit_and_the_queue_requests_get_503_at_once() {
     assert_eq!(status, 503, "{}", String::from_utf8_lossy(&body));
     assert!(started.elapsed() < Duration::from_secs(5), "503 at once");
     assert!(headers.iter().any(|h| h.0 == "retry-after"), "{headers:?}");
-    chunk(&mut first, &log[log.len() / 2..]);
-    end(&mut first);
-    let (status, _, body, _) = response(&mut first);
+    let (status, _, body, _) = finish(first, &log);
     assert_eq!(status, 200);
     assert_eq!(label_messages(&body).len(), 80);
     let (status, _, body, _) = second.join().unwrap();
@@ -364,10 +374,7 @@ fn the_answer_begins_before_the_upload_ends() {
 fn sigterm_lets_in_flight_requests_finish() {
     let server = Server::start(&["--drain-timeout-s", "60"]);
     let log = std::fs::read(fixture("crossing.mcap")).unwrap();
-    let mut s = server.connect();
-    s.write_all(request_head("/v1/label").as_bytes()).unwrap();
-    chunk(&mut s, &log[..log.len() / 2]);
-    std::thread::sleep(Duration::from_millis(300));
+    let s = half_sent(&server, &log);
     let pid = server.child.id().to_string();
     assert!(
         Command::new("kill")
@@ -381,9 +388,7 @@ fn sigterm_lets_in_flight_requests_finish() {
         TcpStream::connect(("127.0.0.1", server.port)).is_err(),
         "no new connections while draining"
     );
-    chunk(&mut s, &log[log.len() / 2..]);
-    end(&mut s);
-    let (status, _, body, complete) = response(&mut s);
+    let (status, _, body, complete) = finish(s, &log);
     assert_eq!(status, 200);
     assert!(complete);
     assert_eq!(label_messages(&body).len(), 80);
@@ -557,12 +562,7 @@ fn a_failure_after_the_answer_began_cuts_it_before_the_footer() {
 fn by_default_nothing_waits_past_the_limit() {
     let server = Server::start(&["--max-concurrent", "1"]);
     let log = std::fs::read(fixture("crossing.mcap")).unwrap();
-    let mut first = server.connect();
-    first
-        .write_all(request_head("/v1/label").as_bytes())
-        .unwrap();
-    chunk(&mut first, &log[..log.len() / 2]);
-    std::thread::sleep(Duration::from_millis(300));
+    let first = half_sent(&server, &log);
     let started = Instant::now();
     let (status, headers, _, _) = post(&server, "/v1/label", &log);
     assert_eq!(status, 503);
@@ -571,7 +571,5 @@ fn by_default_nothing_waits_past_the_limit() {
         headers.iter().any(|h| h.0 == "retry-after" && h.1 == "1"),
         "{headers:?}"
     );
-    chunk(&mut first, &log[log.len() / 2..]);
-    end(&mut first);
-    assert_eq!(response(&mut first).0, 200);
+    assert_eq!(finish(first, &log).0, 200);
 }

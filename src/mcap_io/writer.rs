@@ -151,7 +151,7 @@ impl<W: Write + Seek> LogWriter<W> {
     /// Copies one input record (nothing in sidecar mode but the header's presence).
     pub fn copy(&mut self, item: &Item) -> Result<(), McapError> {
         if self.verbatim.is_some() {
-            return self.copy_verbatim(item).map_err(io);
+            return self.copy_verbatim(item);
         }
         if self.sidecar {
             if let Item::Header { profile } = item {
@@ -163,34 +163,7 @@ impl<W: Write + Seek> LogWriter<W> {
             Item::Header { profile } => {
                 self.open(profile)?;
             }
-            Item::Schema {
-                id,
-                name,
-                encoding,
-                data,
-            } => {
-                self.schema_ids.insert(*id);
-                self.open("")?
-                    .add_schema_with_id(*id, name, encoding, data)?;
-            }
-            Item::Channel {
-                id,
-                schema_id,
-                topic,
-                message_encoding,
-                metadata,
-            } => {
-                if !self.admit_channel(*id, topic) {
-                    return Ok(());
-                }
-                self.open("")?.add_channel_with_id(
-                    *id,
-                    *schema_id,
-                    topic,
-                    message_encoding,
-                    metadata,
-                )?;
-            }
+            Item::Schema { .. } | Item::Channel { .. } => self.define(item, false)?,
             Item::Message { header, data } => {
                 if !self.dropped.contains(&header.channel_id) {
                     self.open("")?.write_to_known_channel(header, data)?;
@@ -225,12 +198,12 @@ impl<W: Write + Seek> LogWriter<W> {
     }
 
     /// [`LogWriter::copy`] for the verbatim writer.
-    fn copy_verbatim(&mut self, item: &Item) -> std::io::Result<()> {
+    fn copy_verbatim(&mut self, item: &Item) -> Result<(), McapError> {
         self.define(item, false)?;
         let Some(w) = self.verbatim.as_mut() else {
             return Ok(());
         };
-        match item {
+        let written = match item {
             Item::Header { profile } => w.header(profile),
             Item::Schema { .. } | Item::Channel { .. } => Ok(()),
             Item::Message { header, data } => {
@@ -258,12 +231,13 @@ impl<W: Write + Seek> LogWriter<W> {
                     None => Ok(()),
                 }
             }
-        }
+        };
+        written.map_err(io)
     }
 
-    /// Registers a schema or channel with the verbatim writer (its record written unless
-    /// it sits in a chunk); channels on harl's topics are dropped.
-    fn define(&mut self, item: &Item, in_chunk: bool) -> std::io::Result<()> {
+    /// Registers a schema or channel and writes its record (the verbatim writer leaves
+    /// out one that sits in a copied chunk); channels on harl's topics are dropped.
+    fn define(&mut self, item: &Item, in_chunk: bool) -> Result<(), McapError> {
         match item {
             Item::Schema {
                 id,
@@ -272,8 +246,12 @@ impl<W: Write + Seek> LogWriter<W> {
                 data,
             } => {
                 self.schema_ids.insert(*id);
-                if let Some(w) = self.verbatim.as_mut() {
-                    w.schema(*id, name, encoding, data, in_chunk)?;
+                match self.verbatim.as_mut() {
+                    Some(w) => w.schema(*id, name, encoding, data, in_chunk).map_err(io)?,
+                    None => {
+                        self.open("")?
+                            .add_schema_with_id(*id, name, encoding, data)?;
+                    }
                 }
             }
             Item::Channel {
@@ -283,10 +261,22 @@ impl<W: Write + Seek> LogWriter<W> {
                 message_encoding,
                 metadata,
             } => {
-                if self.admit_channel(*id, topic)
-                    && let Some(w) = self.verbatim.as_mut()
-                {
-                    w.channel(*id, *schema_id, topic, message_encoding, metadata, in_chunk)?;
+                if !self.admit_channel(*id, topic) {
+                    return Ok(());
+                }
+                match self.verbatim.as_mut() {
+                    Some(w) => w
+                        .channel(*id, *schema_id, topic, message_encoding, metadata, in_chunk)
+                        .map_err(io)?,
+                    None => {
+                        self.open("")?.add_channel_with_id(
+                            *id,
+                            *schema_id,
+                            topic,
+                            message_encoding,
+                            metadata,
+                        )?;
+                    }
                 }
             }
             _ => {}
