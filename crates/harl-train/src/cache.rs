@@ -19,6 +19,8 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
+use crate::history::History;
+
 /// The version of the feature layout; part of every key.
 pub const LAYOUT: u32 = 2;
 /// Bytes of one transition record.
@@ -310,6 +312,9 @@ pub struct FeatureSet {
     pub episodes: u32,
     /// The entries' metadata, in order.
     pub metas: Vec<Meta>,
+    /// Per global row, the row of the frame before it in its episode (its own for an
+    /// episode's first frame): the state of the transition whose next state it is.
+    prev: Vec<u64>,
 }
 
 impl FeatureSet {
@@ -375,13 +380,48 @@ impl FeatureSet {
             rows += meta.frames;
             episodes += meta.episodes as u32;
         }
+        let mut prev: Vec<u64> = (0..rows).collect();
+        for t in &transitions {
+            if t.next != t.obs {
+                prev[t.next as usize] = t.obs;
+            }
+        }
         Ok(Self {
             parts,
             transitions,
             feature_dim,
             episodes,
             metas,
+            prev,
         })
+    }
+
+    /// The row of the frame `back` frames before `row` in its episode, or of the
+    /// episode's first frame when it has fewer.
+    pub fn back(&self, mut row: u64, back: usize) -> u64 {
+        for _ in 0..back {
+            row = self.prev[row as usize];
+        }
+        row
+    }
+
+    /// Reads the policy input of global row `row` into `out`
+    /// (`history.dim(feature_dim)` floats): the row, then the earlier frames'
+    /// ([`crate::history`]).
+    pub fn read_input(
+        &self,
+        row: u64,
+        history: History,
+        out: &mut [f32],
+    ) -> Result<(), CacheError> {
+        let d = self.feature_dim;
+        self.read_row(row, &mut out[..d])?;
+        let mut at = row;
+        for j in 1..=history.frames {
+            at = self.back(at, history.stride);
+            self.read_row(at, &mut out[j * d..(j + 1) * d])?;
+        }
+        Ok(())
     }
 
     /// Reads global row `row` into `out` (`feature_dim` floats).
@@ -464,6 +504,16 @@ mod tests {
         let mut row = [0f32; 2];
         set.read_row(t.next, &mut row).unwrap();
         assert_eq!(row, [12.0, -1.0]);
+        // Row 5's predecessor is row 4 (the transition 4 -> 5), and row 4 starts its
+        // chain: further back stays there.
+        assert_eq!((set.back(5, 1), set.back(5, 3), set.back(3, 1)), (4, 4, 3));
+        let mut input = [0f32; 6];
+        let history = History {
+            frames: 2,
+            stride: 1,
+        };
+        set.read_input(5, history, &mut input).unwrap();
+        assert_eq!(input, [12.0, -1.0, 11.0, -1.0, 11.0, -1.0]);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -18,6 +18,7 @@ use harl::sim::{Occlusion, Outcome, ScenarioOptions, Sim, Traffic};
 
 use crate::features::{Featurizer, Frame};
 use crate::fit::{POLICY_FORMAT, PolicyConfig};
+use crate::history::Memory;
 use crate::nets::{Actor, matrix, values};
 
 /// Episodes run side by side.
@@ -62,12 +63,16 @@ impl Policy {
                 featurizer.encoder_sha256
             ));
         }
-        if featurizer.dim() != config.feature_dim {
+        config
+            .history
+            .validate()
+            .map_err(|e| format!("{}: history: {e}", cp.display()))?;
+        let dim = config.history.dim(featurizer.dim());
+        if dim != config.feature_dim {
             return Err(format!(
-                "{}: expected features of {} floats, the encoder gives {}",
+                "{}: expected inputs of {} floats, the encoder and history give {dim}",
                 cp.display(),
                 config.feature_dim,
-                featurizer.dim()
             ));
         }
         let device = Device::flex();
@@ -82,14 +87,31 @@ impl Policy {
         })
     }
 
-    /// The actions for a batch of frames.
-    pub fn act(&self, frames: &[Frame<'_>]) -> Result<Vec<f64>, String> {
+    /// What an episode's first frame needs: an empty memory of earlier frames.
+    pub fn memory(&self) -> Memory {
+        Memory::new(self.config.history)
+    }
+
+    /// The actions for a batch of frames, each of its own episode with its memory
+    /// (which remembers the frame).
+    pub fn act(
+        &self,
+        frames: &[Frame<'_>],
+        memories: &mut [&mut Memory],
+    ) -> Result<Vec<f64>, String> {
+        assert_eq!(frames.len(), memories.len(), "a memory per frame");
         let d = self.config.feature_dim;
-        let mut rows = self.featurizer.rows(frames)?;
-        for row in rows.chunks_exact_mut(d) {
-            self.config.normalisation.apply(row);
+        let rows = self.featurizer.rows(frames)?;
+        let mut inputs = Vec::with_capacity(frames.len() * d);
+        for (row, memory) in rows
+            .chunks_exact(self.featurizer.dim())
+            .zip(memories.iter_mut())
+        {
+            let at = inputs.len();
+            memory.input(row, &mut inputs);
+            self.config.normalisation.apply(&mut inputs[at..]);
         }
-        let mean = self.actor.mean(matrix(rows, d, &self.device));
+        let mean = self.actor.mean(matrix(inputs, d, &self.device));
         Ok(values(mean).into_iter().map(f64::from).collect())
     }
 }
@@ -137,6 +159,7 @@ pub struct Report {
 struct Lane {
     sim: Sim,
     obs: harl::sim::Observation,
+    memory: Memory,
 }
 
 /// Runs `episodes` episodes of `setting` with `seed`; `progress` hears of each episode.
@@ -174,7 +197,11 @@ pub fn run_setting_in_lanes(
     let mut stops = Vec::new();
     let start = |i: u64| {
         let (sim, obs) = Sim::start(options, seed, i);
-        Lane { sim, obs }
+        Lane {
+            sim,
+            obs,
+            memory: policy.memory(),
+        }
     };
     while next < episodes.min(width) {
         lanes.push(start(next));
@@ -192,20 +219,24 @@ pub fn run_setting_in_lanes(
                 normalised_input(&grey, model.input_size as usize, model)
             })
             .collect();
-        let frames: Vec<Frame<'_>> = lanes
-            .iter()
+        let (frames, mut memories): (Vec<Frame<'_>>, Vec<&mut Memory>) = lanes
+            .iter_mut()
             .zip(&images)
-            .map(|(l, image)| Frame {
-                image,
-                map: &l.obs.semantic,
-                speed_mps: l
-                    .obs
-                    .speed_samples
-                    .last()
-                    .map_or(l.obs.ego.speed, |s| s.speed_mps),
+            .map(|(l, image)| {
+                let frame = Frame {
+                    image,
+                    map: &l.obs.semantic,
+                    speed_mps: l
+                        .obs
+                        .speed_samples
+                        .last()
+                        .map_or(l.obs.ego.speed, |s| s.speed_mps),
+                };
+                (frame, &mut l.memory)
             })
-            .collect();
-        let actions = policy.act(&frames)?;
+            .unzip();
+        let actions = policy.act(&frames, &mut memories)?;
+        drop((frames, memories));
         // Every lane steps on its own action; finished lanes are then replaced by the
         // next episodes in order, or dropped once none are left.
         let mut done = Vec::new();

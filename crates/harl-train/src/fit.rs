@@ -20,6 +20,7 @@ use harl::sim::rng::Rng;
 use crate::algo::{self, AlgoKind, Algorithm, Batch, Hyper};
 use crate::cache::FeatureSet;
 use crate::encoder::EncoderConfig;
+use crate::history::History;
 use crate::nets::matrix;
 
 /// The format of a policy directory; bumped when its layout changes.
@@ -48,6 +49,8 @@ pub struct FitOptions {
     pub resume: bool,
     /// The run's directory.
     pub out: PathBuf,
+    /// Earlier frames stacked into each input.
+    pub history: History,
 }
 
 impl FitOptions {
@@ -73,7 +76,7 @@ impl FitOptions {
         if self.log_every == 0 || self.checkpoint_every == 0 {
             return Err("--log-every and --checkpoint-every: expected at least 1".into());
         }
-        Ok(())
+        self.history.validate()
     }
 }
 
@@ -121,8 +124,11 @@ pub struct PolicyConfig {
     pub encoder: EncoderConfig,
     /// sha256 of the encoder's weights.
     pub encoder_sha256: String,
-    /// Floats per feature row.
+    /// Floats of the policy's input: the encoder's row times (1 + `history.frames`).
     pub feature_dim: usize,
+    /// Earlier frames stacked into each input (none for policies written before it).
+    #[serde(default = "no_history")]
+    pub history: History,
     /// Rewards are multiplied by this before training (IQL reference: 1000 over the
     /// spread of episode returns).
     pub reward_scale: f64,
@@ -133,6 +139,10 @@ pub struct PolicyConfig {
     pub sim_seeds: Vec<u64>,
     /// Feature normalisation.
     pub normalisation: Normalisation,
+}
+
+fn no_history() -> History {
+    History::NONE
 }
 
 /// What a finished run reports (DIR/summary.json).
@@ -148,7 +158,7 @@ pub struct Summary {
     pub steps_per_s: f64,
     /// Transitions per step.
     pub batch_size: usize,
-    /// Floats per feature row.
+    /// Floats of the policy's input.
     pub feature_dim: usize,
     /// Transitions in the dataset (training and held out).
     pub transitions: u64,
@@ -261,13 +271,17 @@ struct State {
     since: u64,
 }
 
-/// Mean of rows over the training transitions' states (a pass over the rows).
-fn normalisation(set: &FeatureSet, train: &[usize]) -> Result<Normalisation, FitError> {
-    let d = set.feature_dim;
+/// Mean of inputs over the training transitions' states (a pass over the rows).
+fn normalisation(
+    set: &FeatureSet,
+    history: History,
+    train: &[usize],
+) -> Result<Normalisation, FitError> {
+    let d = history.dim(set.feature_dim);
     let (mut sum, mut sq) = (vec![0f64; d], vec![0f64; d]);
     let mut row = vec![0f32; d];
     for &i in train {
-        set.read_row(set.transitions[i].obs, &mut row)
+        set.read_input(set.transitions[i].obs, history, &mut row)
             .map_err(|e| FitError::Io(e.to_string()))?;
         for (j, &x) in row.iter().enumerate() {
             sum[j] += f64::from(x);
@@ -297,12 +311,14 @@ pub struct Sampler<'a> {
     pub zeroed: &'a [bool],
     /// Reward multiplier.
     pub reward_scale: f64,
+    /// Earlier frames stacked into each input.
+    pub history: History,
 }
 
 impl Sampler<'_> {
     /// The batch of transitions `idx`.
     pub fn batch(&self, idx: &[usize], device: &Device) -> Result<Batch, FitError> {
-        let d = self.set.feature_dim;
+        let d = self.history.dim(self.set.feature_dim);
         let n = idx.len();
         let (mut obs, mut next) = (vec![0f32; n * d], vec![0f32; n * d]);
         let (mut action, mut reward, mut mask) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
@@ -310,8 +326,8 @@ impl Sampler<'_> {
             let t = &self.set.transitions[i];
             let (o, x) = (&mut obs[k * d..(k + 1) * d], &mut next[k * d..(k + 1) * d]);
             self.set
-                .read_row(t.obs, o)
-                .and_then(|()| self.set.read_row(t.next, x))
+                .read_input(t.obs, self.history, o)
+                .and_then(|()| self.set.read_input(t.next, self.history, x))
                 .map_err(|e| FitError::Io(e.to_string()))?;
             self.norm.apply(o);
             self.norm.apply(x);
@@ -396,7 +412,9 @@ pub fn fit(
         steps: options.steps,
         ..Hyper::default()
     };
-    let norm = normalisation(set, &train)?;
+    let history = options.history;
+    let dim = history.dim(set.feature_dim);
+    let norm = normalisation(set, history, &train)?;
     let config = PolicyConfig {
         format: POLICY_FORMAT,
         version: env!("CARGO_PKG_VERSION").to_string(),
@@ -408,7 +426,8 @@ pub fn fit(
         attention: prepared.attention,
         encoder: prepared.encoder.0.clone(),
         encoder_sha256: prepared.encoder.1.clone(),
-        feature_dim: set.feature_dim,
+        feature_dim: dim,
+        history,
         reward_scale,
         data: prepared.data.clone(),
         sim_seeds: prepared.sim_seeds.clone(),
@@ -420,7 +439,7 @@ pub fn fit(
 
     let device = Device::flex();
     device.seed(options.seed);
-    let mut algo = algo::build(options.algo, set.feature_dim, &hyper, &device);
+    let mut algo = algo::build(options.algo, dim, &hyper, &device);
     let mut state = State {
         step: 0,
         rng: Rng::stream(options.seed, 3).state(),
@@ -466,6 +485,7 @@ pub fn fit(
         norm: &norm,
         zeroed: &split.zeroed,
         reward_scale,
+        history,
     };
     let heldout_batch = if held.is_empty() {
         None
@@ -545,7 +565,7 @@ pub fn fit(
         wall_s: state.wall_s,
         steps_per_s: options.steps as f64 / state.wall_s.max(1e-9),
         batch_size: options.batch_size,
-        feature_dim: set.feature_dim,
+        feature_dim: dim,
         transitions: set.transitions.len() as u64,
         episodes: u64::from(set.episodes),
         heldout_episodes: held_eps,

@@ -17,6 +17,7 @@ pub mod encoder;
 pub mod eval;
 pub mod features;
 pub mod fit;
+pub mod history;
 pub mod nets;
 pub mod onnx;
 pub mod pretrain;

@@ -18,6 +18,7 @@ use harl_train::encoder::EncoderConfig;
 use harl_train::eval::{self, Policy, Setting};
 use harl_train::features::{self, Featurizer, Frame};
 use harl_train::fit::{self, FitError, FitOptions, Prepared};
+use harl_train::history::{History, Memory};
 use harl_train::pretrain::{self, PretrainOptions};
 
 const SEED: u64 = 21;
@@ -118,6 +119,7 @@ fn options(algo: AlgoKind, steps: u64, out: PathBuf) -> FitOptions {
         checkpoint_every: 1000,
         resume: false,
         out,
+        history: History::NONE,
     }
 }
 
@@ -149,6 +151,38 @@ fn features_are_cached_once_and_keyed_by_attention() {
     plain.set.read_row(0, &mut y).expect("row");
     assert_ne!(x[..d - 1], y[..d - 1]);
     assert_eq!(x[d - 1], y[d - 1]);
+}
+
+#[test]
+fn stacked_inputs_are_the_same_from_the_cache_and_from_a_live_memory() {
+    // Training walks back along the transitions; the collision test remembers the
+    // frames it saw. Fed the first episode's frames in order, a memory must build every
+    // input the cache builds.
+    let f = fixture();
+    let p = prepared(f, true);
+    let set = &p.set;
+    let history = History {
+        frames: 3,
+        stride: 2,
+    };
+    let d = set.feature_dim;
+    let mut memory = Memory::new(history);
+    let (mut row, mut cached) = (vec![0f32; d], vec![0f32; history.dim(d)]);
+    let mut checked = 0;
+    for t in set.transitions.iter().filter(|t| t.episode == 0) {
+        set.read_row(t.obs, &mut row).expect("row");
+        set.read_input(t.obs, history, &mut cached).expect("input");
+        let mut live = Vec::new();
+        memory.input(&row, &mut live);
+        assert_eq!(live, cached, "frame {checked} of the first episode");
+        checked += 1;
+    }
+    assert!(checked > 20, "{checked} frames");
+    // Past the first frames the stacked rows are earlier frames', not copies.
+    let last = set.transitions.iter().rfind(|t| t.episode == 0).expect("t");
+    set.read_input(last.obs, history, &mut cached)
+        .expect("input");
+    assert_ne!(cached[..d], cached[d..2 * d]);
 }
 
 #[test]
@@ -330,6 +364,7 @@ fn probe(policy: &Policy) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let (mut brake, mut go, mut rule) = (Vec::new(), Vec::new(), Vec::new());
     for index in 0..3 {
         let (mut sim, mut obs) = Sim::start(options, SEED + 1000, index);
+        let mut memory = policy.memory();
         let mut driver = policy::build(PolicyKind::Rule, &sim.info().layout, sim.policy_rng());
         while obs.outcome.is_none() {
             let grey = Grey {
@@ -344,7 +379,7 @@ fn probe(policy: &Policy) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
                 map: &obs.semantic,
                 speed_mps: speed,
             };
-            let action = policy.act(&[frame]).expect("act")[0];
+            let action = policy.act(&[frame], &mut [&mut memory]).expect("act")[0];
             let ego_front = sim.world().ego.front_x;
             let on_road_ahead = obs.actors.iter().any(|a| {
                 a.scripted

@@ -11,6 +11,7 @@ use harl_train::encoder::EncoderConfig;
 use harl_train::eval::{self, Policy, Report, Setting};
 use harl_train::features::{self, Featurizer};
 use harl_train::fit::{self, FitOptions, Prepared};
+use harl_train::history::History;
 use harl_train::pretrain::{self, PretrainOptions};
 
 #[derive(Parser)]
@@ -115,6 +116,12 @@ enum Command {
         /// A gap between labelled frames longer than this ends an episode (seconds).
         #[arg(long, default_value_t = 1.0)]
         gap_s: f64,
+        /// Earlier frames stacked after the current one in each input (motion).
+        #[arg(long, default_value_t = 0)]
+        history: usize,
+        /// Frames between two stacked frames (10 frames a second in the simulator).
+        #[arg(long, default_value_t = 3)]
+        history_stride: usize,
     },
     /// The collision test: the policy drives the simulator.
     Eval {
@@ -408,6 +415,8 @@ fn main() {
             checkpoint_every,
             cache,
             gap_s,
+            history,
+            history_stride,
         } => {
             let options = FitOptions {
                 algo: match algo {
@@ -423,6 +432,10 @@ fn main() {
                 checkpoint_every,
                 resume,
                 out,
+                history: History {
+                    frames: history,
+                    stride: history_stride,
+                },
             };
             fit_cmd(&data, &encoder, &options, !no_attention, cache, gap_s)
         }
