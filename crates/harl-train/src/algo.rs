@@ -10,15 +10,25 @@
 //! - [`Bc`]: behaviour cloning, the actor's log-likelihood of the logged action: the
 //!   floor any offline RL result must clear.
 //!
-//! CQL, BPPO and TD3+BC implement the same trait.
+//! - [`Cql`]: conservative Q-learning on a SAC learner ([`cql`]).
+//! - [`Td3Bc`]: TD3 with a behaviour-cloning term in the actor's loss ([`td3bc`]).
+//!
+//! BPPO implements the same trait.
 
 use std::path::Path;
 
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
+use harl::sim::rng::Rng;
 
-use crate::nets::{Actor, Critic, Mlp, scalar, soft_update};
+use crate::nets::{Actor, Critic, Mlp, matrix, scalar, soft_update};
+
+pub mod cql;
+pub mod td3bc;
+
+pub use cql::{Cql, CqlHyper};
+pub use td3bc::{Td3Bc, Td3BcHyper};
 
 /// One batch of transitions, on the plain (no autodiff) device.
 pub struct Batch {
@@ -45,6 +55,11 @@ pub enum AlgoKind {
     Iql,
     /// Behaviour cloning.
     Bc,
+    /// Conservative Q-learning.
+    Cql,
+    /// TD3 with behaviour cloning.
+    #[serde(rename = "td3bc")]
+    Td3Bc,
 }
 
 impl AlgoKind {
@@ -53,13 +68,15 @@ impl AlgoKind {
         match self {
             Self::Iql => "iql",
             Self::Bc => "bc",
+            Self::Cql => "cql",
+            Self::Td3Bc => "td3bc",
         }
     }
 }
 
 /// Hyper-parameters (written into the run's config.toml).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct Hyper {
     /// Adam's learning rate, every network.
     pub learning_rate: f64,
@@ -75,6 +92,10 @@ pub struct Hyper {
     pub max_weight: f64,
     /// Steps of the run (the actor's cosine schedule spans them).
     pub steps: u64,
+    /// CQL's own.
+    pub cql: CqlHyper,
+    /// TD3+BC's own.
+    pub td3bc: Td3BcHyper,
 }
 
 impl Default for Hyper {
@@ -87,6 +108,8 @@ impl Default for Hyper {
             temperature: 3.0,
             max_weight: 100.0,
             steps: 100_000,
+            cql: CqlHyper::default(),
+            td3bc: Td3BcHyper::default(),
         }
     }
 }
@@ -105,12 +128,56 @@ pub trait Algorithm {
     fn load(&mut self, dir: &Path) -> Result<(), String>;
 }
 
-/// A new algorithm of `kind` for states of `dim` floats.
-pub fn build(kind: AlgoKind, dim: usize, hyper: &Hyper, device: &Device) -> Box<dyn Algorithm> {
+/// A new algorithm of `kind` for states of `dim` floats; `seed` seeds the noise of
+/// those that draw actions (CQL, TD3+BC).
+pub fn build(
+    kind: AlgoKind,
+    dim: usize,
+    hyper: &Hyper,
+    seed: u64,
+    device: &Device,
+) -> Box<dyn Algorithm> {
     match kind {
         AlgoKind::Iql => Box::new(Iql::new(dim, hyper.clone(), device)),
         AlgoKind::Bc => Box::new(Bc::new(dim, hyper.clone(), device)),
+        AlgoKind::Cql => Box::new(Cql::new(dim, hyper.clone(), seed, device)),
+        AlgoKind::Td3Bc => Box::new(Td3Bc::new(dim, hyper.clone(), seed, device)),
     }
+}
+
+/// Standard normal noise, [rows, 1], from `rng` (Box-Muller: the learners' noise needs
+/// the Gaussian's tails, not the simulator's bounded variates).
+fn normals(rng: &mut Rng, rows: usize, device: &Device) -> Tensor<2> {
+    let mut v = Vec::with_capacity(rows);
+    while v.len() < rows {
+        let (u1, u2) = (1.0 - rng.uniform(), rng.uniform());
+        let r = (-2.0 * u1.ln()).sqrt();
+        let t = 2.0 * std::f64::consts::PI * u2;
+        v.push((r * t.cos()) as f32);
+        v.push((r * t.sin()) as f32);
+    }
+    v.truncate(rows);
+    matrix(v, 1, device)
+}
+
+/// Uniform noise in [lo, hi), [rows, 1], from `rng`.
+fn uniforms(rng: &mut Rng, rows: usize, lo: f64, hi: f64, device: &Device) -> Tensor<2> {
+    let v = (0..rows).map(|_| rng.range(lo, hi) as f32).collect();
+    matrix(v, 1, device)
+}
+
+fn save_rng(rng: &Rng, path: &Path) -> Result<(), String> {
+    std::fs::write(path, rng.state().to_string()).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn load_rng(path: &Path) -> Result<Rng, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    text.trim().parse().map(Rng::new).map_err(|e| {
+        format!(
+            "{}: expected the noise generator's state, found {e}",
+            path.display()
+        )
+    })
 }
 
 fn adam() -> ModuleOptimizer {

@@ -51,6 +51,8 @@ pub struct FitOptions {
     pub out: PathBuf,
     /// Earlier frames stacked into each input.
     pub history: History,
+    /// CQL: tune the conservative multiplier (Lagrange).
+    pub cql_lagrange: bool,
 }
 
 impl FitOptions {
@@ -170,6 +172,10 @@ pub struct Summary {
     pub uds_episodes: u64,
     /// The last metrics line's held-out TD error.
     pub td_error_heldout: Option<f64>,
+    /// The last metrics line's held-out action error: mean squared difference of the
+    /// policy's action and the logged one.
+    #[serde(default)]
+    pub action_mse_heldout: Option<f64>,
 }
 
 /// The episodes' roles in a run.
@@ -405,13 +411,14 @@ pub fn fit(
         .map(|(_, r)| *r)
         .collect();
     let reward_scale = match options.algo {
-        AlgoKind::Iql => reward_scale(&returns),
         AlgoKind::Bc => 1.0,
+        AlgoKind::Iql | AlgoKind::Cql | AlgoKind::Td3Bc => reward_scale(&returns),
     };
-    let hyper = Hyper {
+    let mut hyper = Hyper {
         steps: options.steps,
         ..Hyper::default()
     };
+    hyper.cql.lagrange = options.cql_lagrange;
     let history = options.history;
     let dim = history.dim(set.feature_dim);
     let norm = normalisation(set, history, &train)?;
@@ -439,7 +446,7 @@ pub fn fit(
 
     let device = Device::flex();
     device.seed(options.seed);
-    let mut algo = algo::build(options.algo, dim, &hyper, &device);
+    let mut algo = algo::build(options.algo, dim, &hyper, options.seed, &device);
     let mut state = State {
         step: 0,
         rng: Rng::stream(options.seed, 3).state(),
@@ -487,13 +494,17 @@ pub fn fit(
         reward_scale,
         history,
     };
-    let heldout_batch = if held.is_empty() {
-        None
-    } else {
-        let step = (held.len() / 1024).max(1);
-        let idx: Vec<usize> = held.iter().step_by(step).take(1024).copied().collect();
-        Some(sampler.batch(&idx, &device)?)
+    // Up to 1024 transitions spread evenly over a list.
+    let probe = |of: &[usize]| -> Result<Option<Batch>, FitError> {
+        if of.is_empty() {
+            return Ok(None);
+        }
+        let step = (of.len() / 1024).max(1);
+        let idx: Vec<usize> = of.iter().step_by(step).take(1024).copied().collect();
+        sampler.batch(&idx, &device).map(Some)
     };
+    let heldout_batch = probe(&held)?;
+    let train_batch = probe(&train)?;
     let mut metrics = std::fs::OpenOptions::new()
         .append(true)
         .open(&metrics_path)
@@ -505,6 +516,7 @@ pub fn fit(
         .collect();
     let mut since = state.since;
     let mut last_td = None;
+    let mut last_mse = None;
     let mut clock = Instant::now();
     let mut idx = vec![0usize; options.batch_size];
     while state.step < options.steps {
@@ -537,6 +549,20 @@ pub fn fit(
             line.insert(
                 "td_error_heldout".into(),
                 td.map_or(serde_json::Value::Null, Into::into),
+            );
+            // How far the policy's action is from the logged one on episodes it never
+            // trained on: for a cloned driver, the gap to its training loss is
+            // overfitting.
+            let mse = heldout_batch.as_ref().map(|b| action_mse(algo.actor(), b));
+            last_mse = mse;
+            line.insert(
+                "action_mse_heldout".into(),
+                mse.map_or(serde_json::Value::Null, Into::into),
+            );
+            let mse = train_batch.as_ref().map(|b| action_mse(algo.actor(), b));
+            line.insert(
+                "action_mse_train".into(),
+                mse.map_or(serde_json::Value::Null, Into::into),
             );
             writeln!(metrics, "{}", serde_json::Value::Object(line))
                 .map_err(io_err(&metrics_path))?;
@@ -571,10 +597,17 @@ pub fn fit(
         heldout_episodes: held_eps,
         uds_episodes: split.zeroed.iter().filter(|&&z| z).count() as u64,
         td_error_heldout: last_td,
+        action_mse_heldout: last_mse,
     };
     let json = serde_json::to_vec_pretty(&summary).map_err(|e| FitError::Io(e.to_string()))?;
     write_atomic(&out.join("summary.json"), &json)?;
     Ok(summary)
+}
+
+fn action_mse(actor: &crate::nets::Actor, b: &Batch) -> f64 {
+    use burn::module::Module;
+    let mean = actor.valid().mean(b.obs.clone());
+    crate::nets::scalar((mean - b.action.clone()).powi_scalar(2).mean())
 }
 
 fn truncate_lines(path: &Path, lines: u64) -> Result<(), FitError> {

@@ -43,6 +43,36 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// The network on `[state, action]` for K actions per state, [B, D] and [B, K] ->
+    /// [B, K]. The first layer's state part is computed once per state, not once per
+    /// action: the same numbers as K calls of [`Mlp::forward`], a fraction of the work.
+    pub fn forward_actions(&self, obs: Tensor<2>, actions: Tensor<2>) -> Tensor<2> {
+        let [b, k] = actions.dims();
+        let d = obs.dims()[1];
+        let first = &self.layers[0];
+        let w = first.weight.val();
+        let hidden = w.dims()[1];
+        let mut base = obs.matmul(w.clone().narrow(0, 0, d));
+        if let Some(bias) = &first.bias {
+            base = base + bias.val().unsqueeze::<2>();
+        }
+        let w_action = w.narrow(0, d, 1).unsqueeze::<3>();
+        let h = base.unsqueeze_dim::<3>(1) + actions.unsqueeze_dim::<3>(2) * w_action;
+        let mut x = h.reshape([b * k, hidden]);
+        let last = self.layers.len() - 1;
+        for (i, layer) in self.layers.iter().enumerate() {
+            if i > 0 {
+                x = layer.forward(x);
+            }
+            if i < last {
+                x = relu(x);
+            }
+        }
+        x.reshape([b, k])
+    }
+}
+
 /// Two Q networks of (state, action).
 #[derive(Module, Debug)]
 pub struct Critic {
@@ -63,6 +93,14 @@ impl Critic {
     pub fn forward(&self, obs: Tensor<2>, action: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         let x = Tensor::cat(vec![obs, action], 1);
         (self.q1.forward(x.clone()), self.q2.forward(x))
+    }
+
+    /// Both Q values of K actions per state, [B, K] each ([`Mlp::forward_actions`]).
+    pub fn forward_actions(&self, obs: Tensor<2>, actions: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        (
+            self.q1.forward_actions(obs.clone(), actions.clone()),
+            self.q2.forward_actions(obs, actions),
+        )
     }
 }
 
@@ -89,6 +127,30 @@ impl Actor {
     /// The mean action, [B, 1] in [-1, 1].
     pub fn mean(&self, obs: Tensor<2>) -> Tensor<2> {
         self.net.forward(obs).tanh()
+    }
+
+    /// Reparameterised draws of the tanh-squashed Gaussian (the pre-tanh mean and the
+    /// spread, squashed into [-1, 1]) for standard normal noise `eps`, [B, K]: K actions
+    /// per state and their log-densities, [B, K] each. Its mode is [`Actor::mean`], the
+    /// action the policy takes.
+    pub fn sample(&self, obs: Tensor<2>, eps: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
+        let pre = self.net.forward(obs);
+        let log_std = self
+            .log_std
+            .val()
+            .clamp(LOG_STD.0, LOG_STD.1)
+            .unsqueeze::<2>();
+        let u = pre + log_std.clone().exp() * eps.clone();
+        // log(1 - tanh(u)^2) = 2 (ln 2 - u - softplus(-2u)), softplus(x) written as
+        // max(x, 0) + ln(1 + e^-|x|) so that it never overflows.
+        let x = u.clone().mul_scalar(-2.0);
+        let softplus = x.clone().clamp_min(0.0) + x.abs().neg().exp().log1p();
+        let log_det = (u.clone().neg() - softplus)
+            .add_scalar(std::f64::consts::LN_2)
+            .mul_scalar(2.0);
+        let gauss =
+            eps.powi_scalar(2).mul_scalar(-0.5) - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln();
+        (u.tanh(), gauss - log_det)
     }
 
     /// log pi(action | obs), [B, 1].
@@ -184,4 +246,34 @@ pub fn load_safetensors<M: burn::store::ModuleSnapshot>(
         path.display(),
         missing.join(", ")
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn many_actions_per_state_give_the_numbers_of_one_pass_each() {
+        let device = Device::flex();
+        device.seed(5);
+        let critic = Critic::new(6, &device);
+        let obs: Vec<f32> = (0..18).map(|i| (i as f32 * 0.37).sin()).collect();
+        let actions: Vec<f32> = (0..12).map(|i| (i as f32 * 0.71).cos()).collect();
+        let (many1, many2) = critic.forward_actions(
+            matrix(obs.clone(), 6, &device),
+            matrix(actions.clone(), 4, &device),
+        );
+        let (many1, many2) = (values(many1), values(many2));
+        for state in 0..3 {
+            for k in 0..4 {
+                let (q1, q2) = critic.forward(
+                    matrix(obs[state * 6..(state + 1) * 6].to_vec(), 6, &device),
+                    matrix(vec![actions[state * 4 + k]], 1, &device),
+                );
+                let (q1, q2) = (values(q1)[0], values(q2)[0]);
+                assert!((many1[state * 4 + k] - q1).abs() < 1e-5, "state {state} action {k}");
+                assert!((many2[state * 4 + k] - q2).abs() < 1e-5, "state {state} action {k}");
+            }
+        }
+    }
 }

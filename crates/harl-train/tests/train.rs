@@ -120,6 +120,7 @@ fn options(algo: AlgoKind, steps: u64, out: PathBuf) -> FitOptions {
         resume: false,
         out,
         history: History::NONE,
+        cql_lagrange: false,
     }
 }
 
@@ -306,17 +307,52 @@ fn a_short_iql_fit_lowers_the_td_error() {
 }
 
 #[test]
+fn cql_and_td3bc_lower_their_critic_loss() {
+    let f = fixture();
+    let p = prepared(f, true);
+    for algo in [AlgoKind::Cql, AlgoKind::Td3Bc] {
+        let out = f.dir.join(format!("{}-loss", algo.name()));
+        fit::fit(&options(algo, 200, out.clone()), &p, &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .expect("fit");
+        let m = metrics(&out);
+        assert_eq!(m.len(), 8);
+        let loss = |i: usize| m[i]["critic_loss"].as_f64().expect("critic loss");
+        assert!(
+            loss(7) < 0.7 * loss(0),
+            "{}: squared TD error of the training batches {} over steps 1-25, {} over 176-200",
+            algo.name(),
+            loss(0),
+            loss(7)
+        );
+        let held = m[7]["td_error_heldout"]
+            .as_f64()
+            .expect("held-out TD error");
+        assert!(held.is_finite() && held > 0.0);
+    }
+}
+
+#[test]
 fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
     let f = fixture();
     let p = prepared(f, true);
-    let whole = f.dir.join("iql-whole");
-    fit::fit(&options(AlgoKind::Iql, 120, whole.clone()), &p, &mut |_| {
+    // IQL, and the two learners that draw noise (its generator is in the checkpoint).
+    for algo in [AlgoKind::Iql, AlgoKind::Cql, AlgoKind::Td3Bc] {
+        resume_equals_whole(f, &p, algo);
+    }
+}
+
+fn resume_equals_whole(f: &Fixture, p: &Prepared, algo: AlgoKind) {
+    let name = algo.name();
+    let whole = f.dir.join(format!("{name}-whole"));
+    fit::fit(&options(algo, 120, whole.clone()), p, &mut |_| {
         ControlFlow::Continue(())
     })
     .expect("fit");
-    let parts = f.dir.join("iql-parts");
-    let mut o = options(AlgoKind::Iql, 120, parts.clone());
-    let err = fit::fit(&o, &p, &mut |s| {
+    let parts = f.dir.join(format!("{name}-parts"));
+    let mut o = options(algo, 120, parts.clone());
+    let err = fit::fit(&o, p, &mut |s| {
         if s == 70 {
             ControlFlow::Break(())
         } else {
@@ -328,15 +364,15 @@ fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
     assert!(!parts.join("policy.safetensors").exists());
     // Without --resume the directory is refused; with it the run goes on.
     assert!(matches!(
-        fit::fit(&o, &p, &mut |_| ControlFlow::Continue(())),
+        fit::fit(&o, p, &mut |_| ControlFlow::Continue(())),
         Err(FitError::Usage(_))
     ));
     o.resume = true;
-    fit::fit(&o, &p, &mut |_| ControlFlow::Continue(())).expect("resume");
-    assert_eq!(metrics(&whole), metrics(&parts));
+    fit::fit(&o, p, &mut |_| ControlFlow::Continue(())).expect("resume");
+    assert_eq!(metrics(&whole), metrics(&parts), "{name}");
     assert!(
         tensors(&whole.join("policy.safetensors")) == tensors(&parts.join("policy.safetensors")),
-        "the resumed run's policy differs from the uninterrupted run's"
+        "{name}: the resumed run's policy differs from the uninterrupted run's"
     );
 }
 
@@ -464,6 +500,30 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
         ((side_by_side.success + side_by_side.collision + side_by_side.timeout) * 9.0).round(),
         9.0
     );
+}
+
+#[test]
+fn cql_and_td3bc_policies_brake_for_a_pedestrian_on_the_road() {
+    let f = fixture();
+    let p = prepared(f, true);
+    let harl = harl::Config::default();
+    for algo in [AlgoKind::Td3Bc, AlgoKind::Cql] {
+        let dir = f.dir.join(format!("{}-trained", algo.name()));
+        fit::fit(&options(algo, 1500, dir.clone()), &p, &mut |_| {
+            ControlFlow::Continue(())
+        })
+        .expect("fit");
+        let policy = Policy::load(&dir, harl.clone()).expect("policy");
+        let (brake, go, rule) = probe(&policy);
+        assert!(
+            mean(&brake) < -0.05 && mean(&go) - mean(&brake) > 0.4,
+            "{}: mean action {:.2} with a pedestrian on the road ahead (the rule driver's {:.2}), {:.2} on a clear road",
+            algo.name(),
+            mean(&brake),
+            mean(&rule),
+            mean(&go)
+        );
+    }
 }
 
 fn harl_train(args: &[&str]) -> (i32, String) {

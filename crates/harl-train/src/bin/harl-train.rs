@@ -122,6 +122,9 @@ enum Command {
         /// Frames between two stacked frames (10 frames a second in the simulator).
         #[arg(long, default_value_t = 3)]
         history_stride: usize,
+        /// CQL: tune the conservative term's multiplier (Lagrange) instead of fixing it.
+        #[arg(long)]
+        cql_lagrange: bool,
     },
     /// The collision test: the policy drives the simulator.
     Eval {
@@ -153,6 +156,11 @@ enum Algo {
     Iql,
     /// Behaviour cloning.
     Bc,
+    /// Conservative Q-learning.
+    Cql,
+    /// TD3 with behaviour cloning.
+    #[value(name = "td3bc")]
+    Td3Bc,
 }
 
 type Failure = (String, i32);
@@ -417,11 +425,14 @@ fn main() {
             gap_s,
             history,
             history_stride,
+            cql_lagrange,
         } => {
             let options = FitOptions {
                 algo: match algo {
                     Algo::Iql => AlgoKind::Iql,
                     Algo::Bc => AlgoKind::Bc,
+                    Algo::Cql => AlgoKind::Cql,
+                    Algo::Td3Bc => AlgoKind::Td3Bc,
                 },
                 steps,
                 batch_size,
@@ -436,6 +447,7 @@ fn main() {
                     frames: history,
                     stride: history_stride,
                 },
+                cql_lagrange,
             };
             fit_cmd(&data, &encoder, &options, !no_attention, cache, gap_s)
         }

@@ -1,18 +1,21 @@
 #!/usr/bin/env python3
-"""IQL training speed: `harl-train fit --algo iql` against d3rlpy's IQL, one run, same
-features, same batch size.
+"""Training speed: `harl-train fit --algo A` against d3rlpy's A, one run, same features,
+same batch size, for each A of --algos (iql, cql, td3bc).
 
 harl-train fits first (which also fills its feature cache); this script then reads the
 cache entries of the same logs, encoder and attention setting (frames.f32 and
 transitions.bin, laid out as crates/harl-train/src/cache.rs documents), hands the rows
-to d3rlpy as an MDPDataset and times d3rlpy's IQL (its defaults: 2x256 MLPs, expectile
-0.7, temperature 3.0, Adam 3e-4) for the same number of steps, with torch on 2 threads
+to d3rlpy as an MDPDataset and times d3rlpy's algorithm with its defaults (2x256 MLPs;
+IQL: expectile 0.7, temperature 3.0, Adam 3e-4; CQL: 10 sampled actions, conservative
+weight 5, alpha fixed as harl-train's default (alpha_learning_rate 0); TD3+BC: alpha
+2.5, actor every second step) for the same number of steps, with torch on 2 threads
 and on 1. Set-up (dataset building, network creation) is outside both timings. It also
 prints the roofline both sides share: torch's (MKL or OpenBLAS) float32 matrix product
 on 2 threads at the MLP's shapes and at 1024^3, in GFLOP/s.
 
-    python3 tools/iql_speed.py --harl-train target/release/harl-train \
-        --encoder ENC_DIR --data LOG... [--steps 2000] [--batch-size 256]
+    python3 tools/fit_speed.py --harl-train target/release/harl-train \
+        --encoder ENC_DIR --data LOG... [--algos iql cql td3bc] [--steps 2000] \
+        [--batch-size 256]
 
 Needs d3rlpy (PyPI) and numpy.
 """
@@ -65,12 +68,23 @@ def load_entries(cache, logs, encoder):
         term.append(terminal.astype(np.float32))
         tout.append((last & ~terminal).astype(np.float32))
     if found != want:
-        sys.exit(f"iql_speed: cache {cache}: expected entries for {len(want)} logs, found {len(found)}")
+        sys.exit(f"fit_speed: cache {cache}: expected entries for {len(want)} logs, found {len(found)}")
     return (np.concatenate(obs), np.concatenate(act), np.concatenate(rew),
             np.concatenate(term), np.concatenate(tout))
 
 
-def d3rlpy_steps_per_s(arrays, steps, batch_size, threads):
+def d3rlpy_config(algo, batch_size):
+    import d3rlpy
+    if algo == "iql":
+        return d3rlpy.algos.IQLConfig(batch_size=batch_size)
+    if algo == "cql":
+        return d3rlpy.algos.CQLConfig(batch_size=batch_size, alpha_learning_rate=0.0)
+    if algo == "td3bc":
+        return d3rlpy.algos.TD3PlusBCConfig(batch_size=batch_size)
+    sys.exit(f"fit_speed: --algos: expected iql, cql or td3bc, found {algo}")
+
+
+def d3rlpy_steps_per_s(algo, arrays, steps, batch_size, threads):
     import d3rlpy
     import torch
 
@@ -78,13 +92,13 @@ def d3rlpy_steps_per_s(arrays, steps, batch_size, threads):
     o, a, r, t, to = arrays
     o = (o - o.mean(0)) / np.maximum(o.std(0), 1e-3)
     dataset = d3rlpy.dataset.MDPDataset(o.astype(np.float32), a, r, t, timeouts=to)
-    iql = d3rlpy.algos.IQLConfig(batch_size=batch_size).create(device="cpu:0")
-    iql.build_with_dataset(dataset)
-    iql.fit(dataset, n_steps=20, n_steps_per_epoch=20, show_progress=False,
-            logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    learner = d3rlpy_config(algo, batch_size).create(device="cpu:0")
+    learner.build_with_dataset(dataset)
+    learner.fit(dataset, n_steps=20, n_steps_per_epoch=20, show_progress=False,
+                logger_adapter=d3rlpy.logging.NoopAdapterFactory())
     start = time.perf_counter()
-    iql.fit(dataset, n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
-            logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+    learner.fit(dataset, n_steps=steps, n_steps_per_epoch=steps, show_progress=False,
+                logger_adapter=d3rlpy.logging.NoopAdapterFactory())
     return steps / (time.perf_counter() - start)
 
 
@@ -106,28 +120,34 @@ def main():
     ap.add_argument("--harl-train", required=True)
     ap.add_argument("--encoder", required=True)
     ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--algos", nargs="+", default=["iql"])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--batch-size", type=int, default=256)
     args = ap.parse_args()
     cpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
     model = next((l.split(":", 1)[1].strip() for l in cpu.splitlines() if l.startswith("Model name")), "?")
+    result = {"cpu": model, "steps": args.steps, "batch_size": args.batch_size}
     with tempfile.TemporaryDirectory() as tmp:
         cache = os.environ.get("HARL_CACHE_DIR") or os.path.join(tmp, "cache")
-        out = os.path.join(tmp, "run")
-        subprocess.run([args.harl_train, "fit", "--algo", "iql", "--encoder", args.encoder,
-                        "--data", *args.data, "--out", out, "--steps", str(args.steps),
-                        "--batch-size", str(args.batch_size), "--cache", cache,
-                        "--checkpoint-every", str(args.steps)], check=True)
-        summary = json.load(open(os.path.join(out, "summary.json")))
-        arrays = load_entries(cache, args.data, args.encoder)
-    ours = summary["steps_per_s"]
-    result = {"cpu": model, "steps": args.steps, "batch_size": args.batch_size,
-              "feature_dim": summary["feature_dim"], "transitions": summary["transitions"],
-              "harl_train_steps_per_s": ours}
-    for threads in (2, 1):
-        result[f"d3rlpy_{threads}_threads_steps_per_s"] = d3rlpy_steps_per_s(arrays, args.steps, args.batch_size, threads)
-    result["ratio_vs_d3rlpy_2_threads"] = ours / result["d3rlpy_2_threads_steps_per_s"]
-    d, b = summary["feature_dim"], args.batch_size
+        for algo in args.algos:
+            d3rlpy_config(algo, args.batch_size)
+            out = os.path.join(tmp, algo)
+            subprocess.run([args.harl_train, "fit", "--algo", algo, "--encoder", args.encoder,
+                            "--data", *args.data, "--out", out, "--steps", str(args.steps),
+                            "--batch-size", str(args.batch_size), "--cache", cache,
+                            "--checkpoint-every", str(args.steps)], check=True)
+            summary = json.load(open(os.path.join(out, "summary.json")))
+            arrays = load_entries(cache, args.data, args.encoder)
+            ours = summary["steps_per_s"]
+            row = {"harl_train_steps_per_s": ours}
+            for threads in (2, 1):
+                row[f"d3rlpy_{threads}_threads_steps_per_s"] = d3rlpy_steps_per_s(
+                    algo, arrays, args.steps, args.batch_size, threads)
+            row["ratio_vs_d3rlpy_2_threads"] = ours / row["d3rlpy_2_threads_steps_per_s"]
+            result[algo] = row
+            result["feature_dim"] = summary["feature_dim"]
+            result["transitions"] = summary["transitions"]
+    d, b = result["feature_dim"], args.batch_size
     result["torch_matmul_gflops_2_threads"] = {
         f"{b}x{d + 1}x256": matmul_gflops(b, d + 1, 256, 2),
         f"{b}x256x256": matmul_gflops(b, 256, 256, 2),
