@@ -87,6 +87,12 @@ impl Policy {
         })
     }
 
+    /// The policy's actions for inputs already built and normalised, [B, feature_dim]
+    /// -> [B, 1] (off-policy evaluation reads them from the cache).
+    pub fn mode(&self, inputs: burn::tensor::Tensor<2>) -> burn::tensor::Tensor<2> {
+        self.actor.mean(inputs)
+    }
+
     /// What an episode's first frame needs: an empty memory of earlier frames.
     pub fn memory(&self) -> Memory {
         Memory::new(self.config.history)

@@ -20,4 +20,5 @@ pub mod fit;
 pub mod history;
 pub mod nets;
 pub mod onnx;
+pub mod ope;
 pub mod pretrain;

@@ -271,8 +271,14 @@ mod tests {
                     matrix(vec![actions[state * 4 + k]], 1, &device),
                 );
                 let (q1, q2) = (values(q1)[0], values(q2)[0]);
-                assert!((many1[state * 4 + k] - q1).abs() < 1e-5, "state {state} action {k}");
-                assert!((many2[state * 4 + k] - q2).abs() < 1e-5, "state {state} action {k}");
+                assert!(
+                    (many1[state * 4 + k] - q1).abs() < 1e-5,
+                    "state {state} action {k}"
+                );
+                assert!(
+                    (many2[state * 4 + k] - q2).abs() < 1e-5,
+                    "state {state} action {k}"
+                );
             }
         }
     }

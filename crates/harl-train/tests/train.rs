@@ -19,6 +19,7 @@ use harl_train::eval::{self, Policy, Setting};
 use harl_train::features::{self, Featurizer, Frame};
 use harl_train::fit::{self, FitError, FitOptions, Prepared};
 use harl_train::history::{History, Memory};
+use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
 
 const SEED: u64 = 21;
@@ -483,6 +484,25 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
             mean(&go)
         );
     }
+    // Fitted Q evaluation, from the logs alone, ranks the policy that drives above the
+    // one that barely moves, and brackets its estimate.
+    let ope = |dir: &Path| {
+        let policy = Policy::load(dir, harl.clone()).expect("policy");
+        let options = OpeOptions {
+            steps: 3000,
+            ..OpeOptions::default()
+        };
+        ope::fqe(&policy, &p.set, &options, &mut |_| {}).expect("ope")
+    };
+    let (good, bad) = (ope(&trained), ope(&untrained));
+    assert!(
+        good.estimate > bad.estimate,
+        "FQE: trained {good:?}, untrained {bad:?}"
+    );
+    assert!(
+        good.low <= good.estimate && good.estimate <= good.high,
+        "{good:?}"
+    );
     // The collision test's result does not depend on how many episodes run side by
     // side (the last lanes to finish once stepped on another lane's action).
     let policy = Policy::load(&trained, harl.clone()).expect("policy");
@@ -507,23 +527,30 @@ fn cql_and_td3bc_policies_brake_for_a_pedestrian_on_the_road() {
     let f = fixture();
     let p = prepared(f, true);
     let harl = harl::Config::default();
-    for algo in [AlgoKind::Td3Bc, AlgoKind::Cql] {
+    let mut failed = Vec::new();
+    // TD3+BC's actor follows its critic's Q (alpha 2.5) more than the logged actions,
+    // and the critic needs more steps to learn that speed near a pedestrian costs:
+    // after 4000 steps it brakes at -0.07 on average, after 6000 at -0.15.
+    for (algo, steps) in [(AlgoKind::Td3Bc, 6000), (AlgoKind::Cql, 1500)] {
         let dir = f.dir.join(format!("{}-trained", algo.name()));
-        fit::fit(&options(algo, 1500, dir.clone()), &p, &mut |_| {
+        fit::fit(&options(algo, steps, dir.clone()), &p, &mut |_| {
             ControlFlow::Continue(())
         })
         .expect("fit");
         let policy = Policy::load(&dir, harl.clone()).expect("policy");
         let (brake, go, rule) = probe(&policy);
-        assert!(
-            mean(&brake) < -0.05 && mean(&go) - mean(&brake) > 0.4,
+        let line = format!(
             "{}: mean action {:.2} with a pedestrian on the road ahead (the rule driver's {:.2}), {:.2} on a clear road",
             algo.name(),
             mean(&brake),
             mean(&rule),
             mean(&go)
         );
+        if !(mean(&brake) < -0.05 && mean(&go) - mean(&brake) > 0.4) {
+            failed.push(line);
+        }
     }
+    assert!(failed.is_empty(), "{}", failed.join("\n"));
 }
 
 fn harl_train(args: &[&str]) -> (i32, String) {
@@ -576,6 +603,13 @@ fn bad_input_gets_one_line_and_the_documented_status() {
     ]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("config.toml"), "{err}");
+    // Off-policy evaluation of a directory that holds no policy: exit 2.
+    let (code, err) = harl_train(&["ope", "--policy", &s(&f.dir), "--data", &s(&f.log)]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("config.toml") && err.trim().lines().count() == 1,
+        "{err}"
+    );
     // A UDS share outside [0, 1]: exit 2.
     let (code, err) = harl_train(&[
         "fit",

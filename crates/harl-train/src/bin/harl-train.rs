@@ -12,6 +12,7 @@ use harl_train::eval::{self, Policy, Report, Setting};
 use harl_train::features::{self, Featurizer};
 use harl_train::fit::{self, FitOptions, Prepared};
 use harl_train::history::History;
+use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
 
 #[derive(Parser)]
@@ -147,6 +148,30 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Off-policy evaluation: fitted Q evaluation of a policy on labelled logs.
+    Ope {
+        /// The policy's directory (`harl-train fit --out`).
+        #[arg(long)]
+        policy: PathBuf,
+        /// Labelled logs (ones the policy did not train on, for a held-out estimate).
+        #[arg(long, required = true, num_args = 1..)]
+        data: Vec<PathBuf>,
+        /// Gradient steps of the Q network.
+        #[arg(long, default_value_t = OpeOptions::default().steps)]
+        steps: u64,
+        /// Seed of the network, the sampler and the bootstrap.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// The feature cache (as for `fit`).
+        #[arg(long)]
+        cache: Option<PathBuf>,
+        /// A gap between labelled frames longer than this ends an episode (seconds).
+        #[arg(long, default_value_t = 1.0)]
+        gap_s: f64,
+        /// Write the estimate as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 /// `--algo`.
@@ -275,6 +300,50 @@ fn fit_cmd(
         summary
             .td_error_heldout
             .map_or_else(String::new, |td| format!(", held-out TD error {td:.4}"))
+    );
+    Ok(())
+}
+
+fn ope_cmd(
+    dir: &Path,
+    data: &[PathBuf],
+    options: &OpeOptions,
+    cache: Option<PathBuf>,
+    gap_s: f64,
+    json: Option<&Path>,
+) -> Result<(), Failure> {
+    if options.steps == 0 {
+        return Err(("--steps: expected at least 1".into(), 2));
+    }
+    let dataset = dataset_options(gap_s)?;
+    let harl = harl::Config::default();
+    let policy = Policy::load(dir, harl).map_err(|e| (e, 2))?;
+    let prepared = prepare(
+        data,
+        &dir.join("encoder"),
+        policy.config.attention,
+        cache,
+        &dataset,
+    )?;
+    let bar = bar(options.steps, "steps");
+    bar.set_message("fitted Q evaluation");
+    let estimate = ope::fqe(&policy, &prepared.set, options, &mut |s| {
+        bar.set_position(s)
+    })
+    .map_err(|e| (format!("{}: {e}", prepared.data.join(", ")), e.exit_code()))?;
+    bar.finish_and_clear();
+    if let Some(path) = json {
+        let text = serde_json::to_vec_pretty(&estimate).map_err(|e| (e.to_string(), 1))?;
+        fit::write_atomic(path, &text).map_err(|e| (e.to_string(), e.exit_code()))?;
+    }
+    println!(
+        "harl-train: ope of {}: estimated return {:.3} (95 % bootstrap interval {:.3} to {:.3}) over {} episodes; the logs' drivers got {:.3}",
+        dir.display(),
+        estimate.estimate,
+        estimate.low,
+        estimate.high,
+        estimate.episodes,
+        estimate.behaviour_return
     );
     Ok(())
 }
@@ -450,6 +519,22 @@ fn main() {
                 cql_lagrange,
             };
             fit_cmd(&data, &encoder, &options, !no_attention, cache, gap_s)
+        }
+        Command::Ope {
+            policy,
+            data,
+            steps,
+            seed,
+            cache,
+            gap_s,
+            json,
+        } => {
+            let options = OpeOptions {
+                steps,
+                seed,
+                ..OpeOptions::default()
+            };
+            ope_cmd(&policy, &data, &options, cache, gap_s, json.as_deref())
         }
         Command::Eval {
             policy,
