@@ -129,7 +129,7 @@ pub struct PolicyConfig {
     /// Floats of the policy's input: the encoder's row times (1 + `history.frames`).
     pub feature_dim: usize,
     /// Earlier frames stacked into each input (none for policies written before it).
-    #[serde(default = "no_history")]
+    #[serde(default)]
     pub history: History,
     /// Rewards are multiplied by this before training (IQL reference: 1000 over the
     /// spread of episode returns).
@@ -141,10 +141,6 @@ pub struct PolicyConfig {
     pub sim_seeds: Vec<u64>,
     /// Feature normalisation.
     pub normalisation: Normalisation,
-}
-
-fn no_history() -> History {
-    History::NONE
 }
 
 /// What a finished run reports (DIR/summary.json).

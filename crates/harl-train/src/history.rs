@@ -15,12 +15,19 @@
 use std::collections::VecDeque;
 
 /// Which earlier frames a policy input carries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct History {
     /// Earlier frames stacked after the current one; 0: the current frame alone.
     pub frames: usize,
     /// Frames between two stacked ones (the simulator's camera runs at 10 Hz).
     pub stride: usize,
+}
+
+/// The current frame alone (what policies written before stacking read).
+impl Default for History {
+    fn default() -> Self {
+        Self::NONE
+    }
 }
 
 impl History {

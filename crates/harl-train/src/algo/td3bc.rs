@@ -12,7 +12,7 @@ use std::path::Path;
 
 use burn::module::Module;
 use burn::optim::{GradientsParams, ModuleOptimizer};
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use harl::sim::rng::Rng;
 
 use super::{
@@ -78,20 +78,28 @@ impl Td3Bc {
         }
     }
 
-    /// r + discount * mask * min target Q(s', smoothed target action).
-    fn target_value(&mut self, b: &Batch) -> burn::tensor::Tensor<2> {
-        let t = &self.hyper.td3bc;
-        let rows = b.next.dims()[0];
-        let noise = normals(&mut self.rng, rows, &b.next.device())
-            .mul_scalar(t.noise)
-            .clamp(-t.noise_clip, t.noise_clip);
-        let next_action = (self.target_actor.mean(b.next.clone()) + noise).clamp(-1.0, 1.0);
+    /// r + discount * mask * min target Q(s', target action + `noise`).
+    fn backup(&self, b: &Batch, noise: Option<Tensor<2>>) -> Tensor<2> {
+        let mut next_action = self.target_actor.mean(b.next.clone());
+        if let Some(noise) = noise {
+            next_action = (next_action + noise).clamp(-1.0, 1.0);
+        }
         let (q1, q2) = self.target.forward(b.next.clone(), next_action);
         b.reward.clone()
             + b.mask
                 .clone()
                 .mul(q1.min_pair(q2))
                 .mul_scalar(self.hyper.discount)
+    }
+
+    /// The training backup: with the target policy's smoothing noise, clipped.
+    fn target_value(&mut self, b: &Batch) -> Tensor<2> {
+        let t = &self.hyper.td3bc;
+        let rows = b.next.dims()[0];
+        let noise = normals(&mut self.rng, rows, &b.next.device())
+            .mul_scalar(t.noise)
+            .clamp(-t.noise_clip, t.noise_clip);
+        self.backup(b, Some(noise))
     }
 }
 
@@ -136,13 +144,7 @@ impl Algorithm for Td3Bc {
 
     fn td_error(&self, b: &Batch) -> Option<f64> {
         // Without the smoothing noise: the error of the critic against its own backup.
-        let next_action = self.target_actor.mean(b.next.clone());
-        let (t1, t2) = self.target.forward(b.next.clone(), next_action);
-        let target = b.reward.clone()
-            + b.mask
-                .clone()
-                .mul(t1.min_pair(t2))
-                .mul_scalar(self.hyper.discount);
+        let target = self.backup(b, None);
         let (q1, q2) = self.critic.valid().forward(b.obs.clone(), b.action.clone());
         Some(scalar((q1.min_pair(q2) - target).powi_scalar(2).mean()))
     }
