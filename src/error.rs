@@ -89,6 +89,14 @@ pub enum Error {
         /// Skip counts by reason, in words.
         reasons: String,
     },
+    /// An input holds something other than what was expected (a record, a row).
+    #[error("{file}: {what}")]
+    Invalid {
+        /// The input file.
+        file: String,
+        /// Where, what was expected and what was found.
+        what: String,
+    },
     /// The model does not fit the contract, or inference failed.
     #[error(transparent)]
     Model(#[from] ModelError),
@@ -111,6 +119,7 @@ impl Error {
             | Self::Read { .. }
             | Self::Decode { .. }
             | Self::MissingChannel { .. }
+            | Self::Invalid { .. }
             | Self::NothingLabelled { .. } => ErrorKind::BadInput,
             Self::Write { .. } => ErrorKind::Output,
         }

@@ -65,6 +65,16 @@ impl Drop for AtomicFile {
     }
 }
 
+/// Writes `bytes` to `target` through an [`AtomicFile`]: whole, or not at all.
+pub fn write_atomic(target: &Path, bytes: &[u8]) -> Result<(), Error> {
+    let (atomic, mut file) = AtomicFile::create(target)?;
+    file.write_all(bytes).map_err(|e| Error::Write {
+        file: target.display().to_string(),
+        message: e.to_string(),
+    })?;
+    atomic.commit(file)
+}
+
 /// An input opened for reading: the stream and, for a file, its summary.
 pub struct Input {
     /// The byte stream, positioned at the start of the log.

@@ -29,6 +29,7 @@
 pub mod align;
 pub mod bench;
 pub mod bytes;
+pub mod compare;
 pub mod config;
 pub mod decode;
 pub mod distance;

@@ -176,7 +176,7 @@ fn bad(file: &str, what: String) -> Error {
 type OnMessage<'a> = dyn FnMut(usize, u64, &str, &[u8]) -> Result<(), Error> + 'a;
 
 /// Every message of the channels on `topics` in a log.
-fn for_each(path: &Path, topics: &[&str], f: &mut OnMessage<'_>) -> Result<(), Error> {
+pub(crate) fn for_each(path: &Path, topics: &[&str], f: &mut OnMessage<'_>) -> Result<(), Error> {
     let file = path.display().to_string();
     let input = std::fs::File::open(path).map_err(|source| Error::Open {
         file: file.clone(),

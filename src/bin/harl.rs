@@ -87,6 +87,38 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// Compare harl's unsafe flag with human safe / unsafe judgments of the same frames.
+    Compare(CompareArgs),
+}
+
+#[derive(clap::Args)]
+struct CompareArgs {
+    /// `harl label`'s output (or its sidecar).
+    labelled: PathBuf,
+    /// An annotator's judgments: CSV with a header `log_time_ns,unsafe` (or `frame,unsafe`,
+    /// frame = index among the labelled frames), or the same as a JSON list of objects.
+    /// Repeat for several annotators.
+    #[arg(long, required = true)]
+    human: Vec<PathBuf>,
+    /// Also write the figures and every disagreeing frame as JSON to this file.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// A TOML file whose `[topics] reward` names the label channel.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Bootstrap resamples for the 95% intervals (0: none).
+    #[arg(long, default_value_t = 2000)]
+    bootstrap: usize,
+    /// Consecutive labelled frames resampled together (frames close in time are not
+    /// independent).
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    block_frames: u64,
+    /// The bootstrap's seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Disagreeing frames shown in the table.
+    #[arg(long, default_value_t = 20)]
+    list: usize,
 }
 
 #[derive(clap::Args)]
@@ -581,6 +613,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Command::Simulate(args) => Ok(simulate(args)?),
         Command::Serve(args) => Ok(serve(args)?),
         Command::Watch(args) => Ok(watch(args)?),
+        Command::Compare(args) => Ok(compare(args)?),
         Command::Quality {
             sim,
             labelled,
@@ -595,14 +628,39 @@ fn run(cli: Cli) -> Result<(), Failure> {
             print!("{}", q.to_table());
             if let Some(path) = json {
                 let text = format!("{}\n", q.to_json(&config.quality));
-                std::fs::write(&path, text).map_err(|e| Error::Write {
-                    file: path.display().to_string(),
-                    message: e.to_string(),
-                })?;
+                harl::files::write_atomic(&path, text.as_bytes())?;
             }
             Ok(())
         }
     }
+}
+
+fn compare(args: CompareArgs) -> Result<(), Error> {
+    let config = match &args.config {
+        Some(path) => Config::from_file(path).map_err(Error::from)?,
+        None => Config::default(),
+    };
+    let humans = args
+        .human
+        .iter()
+        .map(|p| harl::compare::read_human(p))
+        .collect::<Result<Vec<_>, _>>()?;
+    let c = harl::compare::compare(
+        &args.labelled,
+        &humans,
+        &config,
+        harl::compare::Bootstrap {
+            resamples: args.bootstrap,
+            block_frames: args.block_frames,
+            seed: args.seed,
+        },
+    )?;
+    print!("{}", c.to_table(args.list));
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&c).expect("figures serialize");
+        harl::files::write_atomic(path, format!("{text}\n").as_bytes())?;
+    }
+    Ok(())
 }
 
 fn main() {
