@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 
 /// (schema file, descriptor set file name in OUT_DIR)
-const SCHEMAS: [(&str, &str); 5] = [
+const SCHEMAS: [(&str, &str); 6] = [
     ("harl/v1/reward.proto", "harl.v1.RewardLabel.fds"),
     // Every simulator message (harl.v1.VehicleSpeed, Imu, Actors, ...) is in this one file.
     ("harl/v1/sim.proto", "harl.v1.sim.fds"),
@@ -17,6 +17,10 @@ const SCHEMAS: [(&str, &str); 5] = [
     (
         "foxglove/CameraCalibration.proto",
         "foxglove.CameraCalibration.fds",
+    ),
+    (
+        "foxglove/ImageAnnotations.proto",
+        "foxglove.ImageAnnotations.fds",
     ),
 ];
 

@@ -90,6 +90,8 @@ pub struct Topics {
     pub reward: String,
     /// Output: the semantic maps, when asked for.
     pub semantic_out: String,
+    /// Output: the image annotations (`--annotate`).
+    pub annotations_out: String,
 }
 
 impl Default for Topics {
@@ -105,6 +107,7 @@ impl Default for Topics {
             distance: "/sim/pedestrian_distance".into(),
             reward: "/harl/reward".into(),
             semantic_out: "/harl/semantic".into(),
+            annotations_out: "/harl/annotations".into(),
         }
     }
 }
@@ -528,6 +531,7 @@ impl Config {
             ("topics.acceleration", &t.acceleration),
             ("topics.reward", &t.reward),
             ("topics.semantic_out", &t.semantic_out),
+            ("topics.annotations_out", &t.annotations_out),
         ] {
             if topic.is_empty() {
                 return Err(invalid(key, "must be a non-empty topic", "\"\""));
@@ -538,6 +542,13 @@ impl Config {
                 "topics.semantic_out",
                 "must differ from topics.reward",
                 &t.semantic_out,
+            ));
+        }
+        if t.annotations_out == t.reward || t.annotations_out == t.semantic_out {
+            return Err(invalid(
+                "topics.annotations_out",
+                "must differ from topics.reward and topics.semantic_out",
+                &t.annotations_out,
             ));
         }
         let f = &self.fields;

@@ -48,6 +48,7 @@ mod tests {
             right: 3,
             road_below: u32::from(on_road),
             sidewalk_below: 0,
+            crossing_below: 0,
             at_bottom_edge: false,
         }
     }

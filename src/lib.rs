@@ -27,6 +27,7 @@
 #![deny(missing_docs)]
 
 pub mod align;
+pub mod annotate;
 pub mod bench;
 pub mod bytes;
 pub mod compare;

@@ -67,6 +67,9 @@ pub struct LabelOptions {
     pub source: Source,
     /// Also write the map of every labelled frame on `topics.semantic_out`.
     pub write_semantic: bool,
+    /// Also write `foxglove.ImageAnnotations` of every labelled frame on
+    /// `topics.annotations_out` ([`crate::annotate`]).
+    pub annotate: bool,
     /// Extra key-value pairs for the `harl` metadata record (for example a model's sha256).
     pub metadata: BTreeMap<String, String>,
     /// mcap write options (compression, chunk size, seeking).
@@ -125,6 +128,7 @@ enum ToWrite {
     Copy(Item),
     Label { log_time: u64, bytes: Vec<u8> },
     Semantic { log_time: u64, bytes: Vec<u8> },
+    Annotations { log_time: u64, bytes: Vec<u8> },
     Metadata(BTreeMap<String, String>),
 }
 
@@ -499,11 +503,13 @@ fn model_stage(
 fn risk_stage(
     config: &Config,
     write_semantic: bool,
+    annotate: bool,
     progress: &dyn Progress,
     mut rx: Receiver<Vec<Segmented>>,
     mut to_write: Batcher<ToWrite>,
 ) -> Report {
     let mut tracker = RiskTracker::new(config);
+    let mut annotator = annotate.then(|| crate::annotate::Annotator::new(config));
     let mut report = Report {
         reward_min: f64::INFINITY,
         reward_max: f64::NEG_INFINITY,
@@ -574,6 +580,13 @@ fn risk_stage(
                 pedestrian_distance_m: d,
                 action: frame.action,
             };
+            if let Some(a) = annotator.as_mut() {
+                let size = crate::annotate::image_size(&frame.frame.image);
+                let bytes = a.annotate(t, size, &map, &risk, &label).encode_to_vec();
+                if !to_write.push(ToWrite::Annotations { log_time: t, bytes }) {
+                    return report;
+                }
+            }
             report.labelled += 1;
             report.unsafe_frames += u64::from(risk.unsafe_);
             report.reward_min = report.reward_min.min(terms.total);
@@ -621,6 +634,11 @@ fn write_stage<W: Write + Seek>(
                 ToWrite::Semantic { log_time, bytes } => {
                     writer
                         .write(OutputChannel::Semantic, log_time, &bytes)
+                        .map_err(fail)?;
+                }
+                ToWrite::Annotations { log_time, bytes } => {
+                    writer
+                        .write(OutputChannel::Annotations, log_time, &bytes)
                         .map_err(fail)?;
                 }
                 ToWrite::Metadata(extra) => metadata.extend(extra),
@@ -718,6 +736,7 @@ where
         summary,
         source,
         write_semantic,
+        annotate,
         metadata: extra_metadata,
         write_options,
         allow_empty,
@@ -766,6 +785,18 @@ where
             },
         ));
     }
+    if annotate {
+        specs.push((
+            OutputChannel::Annotations,
+            ChannelSpec {
+                topic: config.topics.annotations_out.clone(),
+                schema_name: "foxglove.ImageAnnotations",
+                schema_encoding: "protobuf",
+                schema: crate::proto::IMAGE_ANNOTATIONS_FDS,
+                message_encoding: "protobuf",
+            },
+        ));
+    }
     let semantic_seen = Arc::new(AtomicBool::new(false));
     let verbatim = config.output.copy_chunks && !sidecar;
     let copy = if verbatim {
@@ -777,7 +808,12 @@ where
     } else {
         ChunkCopy::Rewrite
     };
-    let writer = LogWriter::new(output, write_options, sidecar, copy, specs);
+    let stale = [&config.topics.semantic_out, &config.topics.annotations_out]
+        .into_iter()
+        .filter(|t| !specs.iter().any(|(_, s)| &&s.topic == t))
+        .cloned()
+        .collect();
+    let writer = LogWriter::new(output, write_options, sidecar, copy, specs).dropping(stale);
 
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
@@ -852,7 +888,14 @@ where
         let c = config.clone();
         let risk_write = Batcher::new(write_tx);
         let risk = tokio::task::spawn_blocking(move || {
-            risk_stage(&c, write_semantic, progress.as_ref(), risk_rx, risk_write)
+            risk_stage(
+                &c,
+                write_semantic,
+                annotate,
+                progress.as_ref(),
+                risk_rx,
+                risk_write,
+            )
         });
         let file = input_name.clone();
         let abort = aborted.clone();

@@ -28,6 +28,9 @@ pub const RAW_IMAGE_FDS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/foxgl
 /// FileDescriptorSet of `foxglove.CompressedImage`.
 pub const COMPRESSED_IMAGE_FDS: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.CompressedImage.fds"));
+/// FileDescriptorSet of `foxglove.ImageAnnotations` (and the messages it holds).
+pub const IMAGE_ANNOTATIONS_FDS: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.ImageAnnotations.fds"));
 /// FileDescriptorSet of `foxglove.CameraCalibration`.
 pub const CAMERA_CALIBRATION_FDS: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.CameraCalibration.fds"));

@@ -513,6 +513,7 @@ async fn label(
         summary: None,
         source,
         write_semantic: false,
+        annotate: false,
         metadata: BTreeMap::new(),
         write_options,
         allow_empty: false,

@@ -170,6 +170,7 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
                     summary: None,
                     source: source.clone(),
                     write_semantic: false,
+                    annotate: false,
                     metadata: BTreeMap::new(),
                     write_options: crate::mcap_io::write_options(&config.output, threads),
                     allow_empty: false,

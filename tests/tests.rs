@@ -919,6 +919,7 @@ mod backpressure {
             summary: None,
             source: harl::segment::Source::GroundTruth,
             write_semantic: false,
+            annotate: false,
             metadata: Default::default(),
             allow_empty: false,
         };

@@ -6,7 +6,8 @@
 #      channel as a ROS 2 message decoded by mcap-ros2-support and rosbags; the
 #      verbatim chunk copy on logs of every chunk layout, read back by the Python and
 #      the TypeScript (@mcap/core, installed by npm) readers; `harl quality` against
-#      an independent recount from the simulator's logs;
+#      an independent recount from the simulator's logs; `--annotate`'s boxes against
+#      an independent reading of the maps (scipy);
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
 #   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
 #      unit tests and the integration tests on the fixture logs; the trainer's crate.
@@ -36,6 +37,7 @@ for log in crossing variants; do
 done
 python3 tests/python/check_verbatim.py "$harl"
 python3 tests/python/check_quality.py "$harl"
+python3 tests/python/check_annotations.py "$harl"
 
 for log in crossing variants; do
   "$harl" label "fixtures/$log.mcap" -o "$out/$log.model.mcap" --quiet \

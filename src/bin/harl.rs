@@ -270,6 +270,11 @@ struct LabelArgs {
     /// Also write each labelled frame's map on /harl/semantic (foxglove.RawImage mono8).
     #[arg(long)]
     write_semantic: bool,
+    /// Also write why each labelled frame is (un)safe as foxglove.ImageAnnotations on
+    /// /harl/annotations: pedestrian boxes by level, probe bands, occluding vehicles, and
+    /// a line of c_t, P_t and the reward.
+    #[arg(long)]
+    annotate: bool,
     /// No progress bar and no summary line.
     #[arg(short, long)]
     quiet: bool,
@@ -397,6 +402,7 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         summary: None,
         source,
         write_semantic: args.write_semantic,
+        annotate: args.annotate,
         metadata,
         write_options,
         allow_empty: args.allow_empty,

@@ -27,6 +27,8 @@ pub enum OutputChannel {
     Reward,
     /// `/harl/semantic`, foxglove.RawImage.
     Semantic,
+    /// `/harl/annotations`, foxglove.ImageAnnotations.
+    Annotations,
 }
 
 /// Topic, schema name and FileDescriptorSet of an output channel.
@@ -72,6 +74,8 @@ pub struct LogWriter<W: Write + Seek> {
     schema_ids: BTreeSet<u16>,
     channel_ids: BTreeSet<u16>,
     dropped: HashSet<u16>,
+    /// Topics of harl's outputs not written this run, dropped from the input as well.
+    stale: Vec<String>,
     sequence: u32,
 }
 
@@ -112,8 +116,16 @@ impl<W: Write + Seek> LogWriter<W> {
             schema_ids: BTreeSet::new(),
             channel_ids: BTreeSet::new(),
             dropped: HashSet::new(),
+            stale: Vec::new(),
             sequence: 0,
         }
+    }
+
+    /// Also drops the input's channels on `topics` (harl's outputs this run does not
+    /// write: a relabelled log must not keep an earlier run's maps or overlays).
+    pub fn dropping(mut self, topics: Vec<String>) -> Self {
+        self.stale = topics;
+        self
     }
 
     fn open(&mut self, profile: &str) -> Result<&mut mcap::Writer<W>, McapError> {
@@ -133,7 +145,7 @@ impl<W: Write + Seek> LogWriter<W> {
     }
 
     fn is_output_topic(&self, topic: &str) -> bool {
-        self.specs.iter().any(|(_, s)| s.topic == topic)
+        self.specs.iter().any(|(_, s)| s.topic == topic) || self.stale.iter().any(|t| t == topic)
     }
 
     /// Notes an input channel's id: taken, or (on one of harl's output topics, a log

@@ -88,6 +88,11 @@ impl ClassGroups {
     fn of(&self, class: u8) -> u8 {
         self.bits[usize::from(class)]
     }
+
+    /// Whether `class` is a vehicle class.
+    pub fn is_vehicle(&self, class: u8) -> bool {
+        self.of(class) & VEHICLE != 0
+    }
 }
 
 /// One pedestrian blob.
@@ -107,6 +112,9 @@ pub struct Blob {
     pub road_below: u32,
     /// Sidewalk pixels in the probe band below the blob.
     pub sidewalk_below: u32,
+    /// Crossing pixels in the probe band below the blob (also road surface when the
+    /// crossing classes are).
+    pub crossing_below: u32,
     /// The blob's lowest row is the image's last row: no band, right in front of the car.
     pub at_bottom_edge: bool,
 }
@@ -120,6 +128,40 @@ impl Blob {
     /// On the road: more road surface than sidewalk below it, or at the bottom edge.
     pub fn on_road(&self) -> bool {
         self.at_bottom_edge || self.road_below > self.sidewalk_below
+    }
+
+    /// Where it stands, for people: on the road, and there on a crossing when crossing
+    /// pixels are most of the surface below it; else on the sidewalk.
+    pub fn level(&self) -> Level {
+        if !self.on_road() {
+            Level::Sidewalk
+        } else if 2 * self.crossing_below > self.road_below.max(self.crossing_below) {
+            Level::Crossing
+        } else {
+            Level::Road
+        }
+    }
+}
+
+/// Where a pedestrian blob stands ([`Blob::level`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    /// On the road (F_p high).
+    Road,
+    /// On the road, on a crossing (F_p high).
+    Crossing,
+    /// On the sidewalk (F_p low).
+    Sidewalk,
+}
+
+impl Level {
+    /// `road`, `crossing` or `sidewalk`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Road => "road",
+            Self::Crossing => "crossing",
+            Self::Sidewalk => "sidewalk",
+        }
     }
 }
 
@@ -222,6 +264,7 @@ impl BlobFinder {
             right: x0,
             road_below: 0,
             sidewalk_below: 0,
+            crossing_below: 0,
             at_bottom_edge: false,
         };
         self.seen[start] = generation;
@@ -265,6 +308,7 @@ fn probe_surface(blob: &mut Blob, map: &ClassMap, groups: &ClassGroups, rows: u3
             let g = groups.of(class);
             blob.road_below += u32::from(g & ROAD != 0);
             blob.sidewalk_below += u32::from(g & SIDEWALK != 0);
+            blob.crossing_below += u32::from(g & CROSSING != 0);
         }
     }
 }

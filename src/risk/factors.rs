@@ -18,6 +18,8 @@ pub struct Assessment {
     pub probability: f64,
     /// c_t.
     pub unsafe_: bool,
+    /// The crossing counted as occluded (F_c at its medium level).
+    pub occluded: bool,
     /// The blobs found, for the distance estimate.
     pub blobs: Vec<Blob>,
 }
@@ -41,13 +43,17 @@ pub fn pedestrian_factor(blobs: &[Blob], r: &Risk) -> f64 {
 pub fn crossing_factor(scene: &Scene, r: &Risk) -> f64 {
     if scene.crossing_pixels < r.min_crossing_pixels {
         r.level_none
-    } else if f64::from(scene.vehicle_pixels)
-        >= r.occlusion_fraction * f64::from(scene.total_pixels)
-    {
+    } else if occluded(scene, r) {
         r.level_medium
     } else {
         r.level_low
     }
+}
+
+/// A crossing in view with vehicles covering at least `occlusion_fraction` of the image.
+pub fn occluded(scene: &Scene, r: &Risk) -> bool {
+    scene.crossing_pixels >= r.min_crossing_pixels
+        && f64::from(scene.vehicle_pixels) >= r.occlusion_fraction * f64::from(scene.total_pixels)
 }
 
 /// F_h from the memory bank (bit i = m_i): medium when m0 = 0 and any of m1..m_k is 1.
@@ -78,6 +84,7 @@ mod tests {
             right: 1,
             road_below: u32::from(on_road) * 5,
             sidewalk_below: u32::from(!on_road) * 5,
+            crossing_below: 0,
             at_bottom_edge: false,
         }
     }

@@ -8,6 +8,6 @@ pub mod blobs;
 pub mod factors;
 pub mod tracker;
 
-pub use blobs::{Blob, ClassGroups};
+pub use blobs::{Blob, ClassGroups, Level};
 pub use factors::Assessment;
 pub use tracker::RiskTracker;

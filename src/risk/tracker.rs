@@ -60,6 +60,7 @@ impl RiskTracker {
             total,
             probability,
             unsafe_: probability > r.threshold,
+            occluded: factors::occluded(&scene, r),
             blobs: scene.blobs,
         }
     }

@@ -24,6 +24,7 @@ pub fn label_as(sim: &Path, out: &Path, encoding: harl::label_codec::LabelEncodi
         summary: None,
         source: harl::segment::Source::GroundTruth,
         write_semantic: false,
+        annotate: false,
         metadata: Default::default(),
         allow_empty: false,
     };
