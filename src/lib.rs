@@ -44,6 +44,7 @@ pub mod mcap_io;
 pub mod pipeline;
 pub mod proto;
 pub mod quality;
+pub mod report;
 pub mod reward;
 pub mod risk;
 pub mod ros2_types;

@@ -606,6 +606,18 @@ fn risk_stage(
         "unsafe_frames".to_string(),
         report.unsafe_frames.to_string(),
     );
+    metadata.insert(
+        "skipped_frames".to_string(),
+        report.skipped.values().sum::<u64>().to_string(),
+    );
+    if !report.skipped.is_empty() {
+        let reasons: Vec<String> = report
+            .skipped
+            .iter()
+            .map(|(reason, n)| format!("{n} {reason}"))
+            .collect();
+        metadata.insert("skip_reasons".to_string(), reasons.join("; "));
+    }
     to_write.push(ToWrite::Metadata(metadata));
     to_write.flush();
     report

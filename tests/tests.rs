@@ -7,9 +7,9 @@
     reason = "paths in tests are UTF-8; a panic is a test failure"
 )]
 
-mod compare;
 mod ros2;
 mod serve;
+mod views;
 
 mod util {
     use std::path::{Path, PathBuf};

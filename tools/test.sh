@@ -7,7 +7,8 @@
 #      verbatim chunk copy on logs of every chunk layout, read back by the Python and
 #      the TypeScript (@mcap/core, installed by npm) readers; `harl quality` against
 #      an independent recount from the simulator's logs; `--annotate`'s boxes against
-#      an independent reading of the maps (scipy);
+#      an independent reading of the maps (scipy); `harl report`'s page rendered in
+#      headless Chromium (a screenshot left in target/test-artifacts/);
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
 #   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
 #      unit tests and the integration tests on the fixture logs; the trainer's crate.
@@ -20,6 +21,10 @@ if ! command -v node > /dev/null; then
   (apt-get update -qq && apt-get install -y -qq nodejs npm) > /dev/null
 fi
 (cd tests/ts && npm ci --silent --no-audit --no-fund)
+if ! command -v chromium > /dev/null; then
+  echo "test.sh: Chromium is needed to render harl report's page; installing Debian's package"
+  (apt-get update -qq && apt-get install -y -qq chromium) > /dev/null
+fi
 
 cargo build --locked --bin harl
 harl=target/debug/harl
@@ -38,6 +43,7 @@ done
 python3 tests/python/check_verbatim.py "$harl"
 python3 tests/python/check_quality.py "$harl"
 python3 tests/python/check_annotations.py "$harl"
+python3 tests/python/check_report.py "$harl" target/test-artifacts/report.png
 
 for log in crossing variants; do
   "$harl" label "fixtures/$log.mcap" -o "$out/$log.model.mcap" --quiet \

@@ -89,6 +89,33 @@ enum Command {
     },
     /// Compare harl's unsafe flag with human safe / unsafe judgments of the same frames.
     Compare(CompareArgs),
+    /// Write one self-contained HTML page that shows what harl decided over labelled logs.
+    Report(ReportArgs),
+}
+
+#[derive(clap::Args)]
+struct ReportArgs {
+    /// `harl label` outputs.
+    #[arg(required = true)]
+    logs: Vec<PathBuf>,
+    /// The HTML file to write.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// A TOML file naming the topics (`[topics]`) and classes.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Episodes per log drawn over time (collisions first).
+    #[arg(long, default_value_t = 6)]
+    episodes: usize,
+    /// Frames where c_t flips shown per log, sampled uniformly.
+    #[arg(long, default_value_t = 12)]
+    thumbnails: usize,
+    /// Frames sampled for the state views, over all logs.
+    #[arg(long, default_value_t = 1500)]
+    sample: usize,
+    /// The samplers' seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(clap::Args)]
@@ -620,6 +647,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Command::Serve(args) => Ok(serve(args)?),
         Command::Watch(args) => Ok(watch(args)?),
         Command::Compare(args) => Ok(compare(args)?),
+        Command::Report(args) => Ok(report(args)?),
         Command::Quality {
             sim,
             labelled,
@@ -639,6 +667,35 @@ fn run(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
     }
+}
+
+fn report(args: ReportArgs) -> Result<(), Error> {
+    let config = match &args.config {
+        Some(path) => Config::from_file(path).map_err(Error::from)?,
+        None => Config::default(),
+    };
+    let started = std::time::Instant::now();
+    let made = harl::report::write(
+        &args.logs,
+        &args.output,
+        &config,
+        &harl::report::Options {
+            episodes: args.episodes,
+            thumbnails: args.thumbnails,
+            sample: args.sample,
+            seed: args.seed,
+            ..harl::report::Options::default()
+        },
+    )?;
+    eprintln!(
+        "harl: wrote {} ({} logs, {} labelled frames, {} kB) in {:.2} s",
+        args.output.display(),
+        made.logs,
+        made.frames,
+        made.bytes / 1000,
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 fn compare(args: CompareArgs) -> Result<(), Error> {

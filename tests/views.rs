@@ -1,5 +1,6 @@
-//! `harl compare` on crossing.mcap's labels and the two annotators under
-//! `fixtures/human/`, every figure against a hand computation.
+//! The views of harl's labels: `harl compare` on crossing.mcap's labels and the two
+//! annotators under `fixtures/human/` (every figure against a hand computation), and
+//! `harl report` (its browser test is tests/python/check_report.py).
 
 use serde_json::Value;
 
@@ -211,5 +212,43 @@ fn bad_inputs_get_one_line_and_exit_3() {
     }
     let out = harl(&["compare", labelled]);
     assert_eq!(out.status.code(), Some(2), "{}", stderr(&out));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn report_of_a_labelled_log_and_its_bad_inputs() {
+    let dir = scratch("report");
+    let labelled = dir.join("crossing.mcap");
+    let labelled = labelled.to_str().unwrap();
+    label_ok(
+        fixture("crossing.mcap").to_str().unwrap(),
+        labelled,
+        &["--quiet", "--annotate"],
+    );
+    let page = dir.join("report.html");
+    let page = page.to_str().unwrap();
+    run_ok(&["report", labelled, "-o", page]);
+    let html = std::fs::read_to_string(page).unwrap();
+    // The fixture's 80 frames, 25 unsafe, one pseudo-episode; its 7 flips (15-16, 23-24,
+    // 53-54, 54-55, 55-56, 63-64, 71-72) all shown, with overlays.
+    assert!(
+        html.contains("<td>80</td><td>80</td><td>0</td><td>31.2%</td>"),
+        "counts"
+    );
+    assert_eq!(html.matches("class=\"flip\"").count(), 7);
+    assert!(html.contains("class=\"overlay\""));
+    assert!(html.contains("data-plot=\"log0-ep0-risk\""));
+    let unlabelled = fixture("crossing.mcap");
+    for (log, says) in [
+        (unlabelled.to_str().unwrap(), "missing channel /harl/reward"),
+        ("/nonexistent.mcap", "cannot open"),
+    ] {
+        let out = dir.join("bad.html");
+        let run = harl(&["report", labelled, log, "-o", out.to_str().unwrap()]);
+        let err = stderr(&run);
+        assert_eq!(run.status.code(), Some(3), "{err}");
+        assert!(err.contains(says) && err.lines().count() == 1, "{err}");
+        assert!(!out.exists(), "no page after a failure");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
