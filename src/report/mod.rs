@@ -910,12 +910,45 @@ fn episode_charts(prefix: &str, row: &EpisodeRow, series: &Series) -> String {
     )
 }
 
+/// `f(0..n)` on up to one thread a core, the results in order.
+fn parallel<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |t| t.get())
+        .min(n)
+        .max(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<T>>> =
+        (0..n).map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if i >= n {
+                        break;
+                    }
+                    let r = f(i);
+                    if let Ok(mut slot) = results[i].lock() {
+                        *slot = Some(r);
+                    }
+                }
+            });
+        }
+    });
+    results
+        .into_iter()
+        .filter_map(|m| m.into_inner().ok().flatten())
+        .collect()
+}
+
 /// Writes the report of `logs` to `out`.
 pub fn write(logs: &[PathBuf], out: &Path, config: &Config, o: &Options) -> Result<Made, Error> {
+    // Logs are read on up to one thread a core; each log's samplers have their own
+    // seeded streams, so the page does not depend on the threads.
     let mut scans = Vec::with_capacity(logs.len());
     let mut spans = Vec::with_capacity(logs.len());
-    for (i, log) in logs.iter().enumerate() {
-        let (scan, span) = first_pass(log, config, o, i as u64)?;
+    for r in parallel(logs.len(), |i| first_pass(&logs[i], config, o, i as u64)) {
+        let (scan, span) = r?;
         scans.push(scan);
         spans.push(span);
     }
@@ -941,12 +974,31 @@ pub fn write(logs: &[PathBuf], out: &Path, config: &Config, o: &Options) -> Resu
     });
     // The state sample over all logs: each log's share of it by its frames.
     let total: u64 = scans.iter().map(|s| s.labelled).sum();
-    let mut vectors: Vec<(Vec<f32>, Brief)> = Vec::new();
-    for ((log, s), span) in logs.iter().zip(scans.iter_mut()).zip(&spans) {
+    for s in &mut scans {
         let k = ((o.sample as f64) * s.labelled as f64 / total.max(1) as f64).ceil() as usize;
         s.sample.k = k.max(1);
-        label_pass(log, config, o, s, span, &bins)?;
-        pixel_pass(log, config, s, &mut vectors)?;
+    }
+    let slots: Vec<std::sync::Mutex<Option<Scan>>> = scans
+        .into_iter()
+        .map(|s| std::sync::Mutex::new(Some(s)))
+        .collect();
+    let done = parallel(logs.len(), |i| {
+        let mut s = slots[i]
+            .lock()
+            .ok()
+            .and_then(|mut g| g.take())
+            .ok_or_else(|| Error::Usage("internal error: a log was read twice".into()))?;
+        let mut v = Vec::new();
+        label_pass(&logs[i], config, o, &mut s, &spans[i], &bins)?;
+        pixel_pass(&logs[i], config, &mut s, &mut v)?;
+        Ok::<_, Error>((s, v))
+    });
+    let mut scans = Vec::with_capacity(logs.len());
+    let mut vectors: Vec<(Vec<f32>, Brief)> = Vec::new();
+    for r in done {
+        let (s, v) = r?;
+        scans.push(s);
+        vectors.extend(v);
     }
     let started = Instant::now();
     let (coords, explained) = pca2(&vectors.iter().map(|(v, _)| v.clone()).collect::<Vec<_>>());
