@@ -238,6 +238,18 @@ fn report_of_a_labelled_log_and_its_bad_inputs() {
     assert_eq!(html.matches("class=\"flip\"").count(), 7);
     assert!(html.contains("class=\"overlay\""));
     assert!(html.contains("data-plot=\"log0-ep0-risk\""));
+    // With both annotators: the comparison of figures_match_a_hand_computation, and
+    // its nine disagreeing frames as thumbnails.
+    let (a, b) = (
+        human("crossing.annotator-a.csv"),
+        human("crossing.annotator-b.json"),
+    );
+    run_ok(&["report", labelled, "-o", page, "--human", &a, "--human", &b]);
+    let html = std::fs::read_to_string(page).unwrap();
+    assert!(html.contains("<td>80</td><td>24</td><td>1</td><td>6</td><td>49</td><td>0.960 ["));
+    assert!(html.contains("<td>70</td><td>24</td><td>1</td><td>1</td><td>44</td>"));
+    assert_eq!(html.matches("class=\"flip disagreement\"").count(), 9);
+    assert!(html.contains("frame 54 (log_time 6400000000): harl 1, annotators 0 1"));
     let unlabelled = fixture("crossing.mcap");
     for (log, says) in [
         (unlabelled.to_str().unwrap(), "missing channel /harl/reward"),

@@ -116,6 +116,11 @@ struct ReportArgs {
     /// The samplers' seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Human judgments (as `harl compare --human`): each log whose frames a file judges
+    /// gets the comparison and its disagreeing frames (a file keyed by frame index goes
+    /// with the first log).
+    #[arg(long)]
+    human: Vec<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -675,8 +680,14 @@ fn report(args: ReportArgs) -> Result<(), Error> {
         None => Config::default(),
     };
     let started = std::time::Instant::now();
+    let humans = args
+        .human
+        .iter()
+        .map(|p| harl::compare::read_human(p))
+        .collect::<Result<Vec<_>, _>>()?;
     let made = harl::report::write(
         &args.logs,
+        &humans,
         &args.output,
         &config,
         &harl::report::Options {

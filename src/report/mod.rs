@@ -229,6 +229,9 @@ struct Scan {
     // The second pass.
     hist: [Vec<u64>; 4],
     thumbs: Vec<String>,
+    /// harl against the human files that judge this log's frames (`--human`).
+    comparison: Option<crate::compare::Comparison>,
+    disagreement_thumbs: Vec<String>,
 }
 
 fn bad(file: &str, what: String) -> Error {
@@ -344,6 +347,8 @@ fn first_pass(
         has_annotations: false,
         hist: Default::default(),
         thumbs: Vec::new(),
+        comparison: None,
+        disagreement_thumbs: Vec::new(),
     };
     let mut spans: Vec<Span> = Vec::new();
     let reward_topic = config.topics.reward.clone();
@@ -657,7 +662,18 @@ fn pixel_pass(
         .iter()
         .map(|x| (x.log_time, x.brief))
         .collect();
-    let want_flip: HashSet<u64> = s.flips.items.iter().map(|f| f.log_time).collect();
+    let disagreements: Vec<crate::compare::Disagreement> = s
+        .comparison
+        .as_ref()
+        .map(|c| c.disagreements.iter().take(s.flips.k).cloned().collect())
+        .unwrap_or_default();
+    let want_flip: HashSet<u64> = s
+        .flips
+        .items
+        .iter()
+        .map(|f| f.log_time)
+        .chain(disagreements.iter().map(|d| d.log_time_ns))
+        .collect();
     let mut greys: HashMap<u64, crate::segment::preprocess::Grey> = HashMap::new();
     let mut sizes: HashMap<u64, (u32, u32)> = HashMap::new();
     let mut overlays: HashMap<u64, ImageAnnotations> = HashMap::new();
@@ -741,26 +757,23 @@ fn pixel_pass(
         Ok(())
     })?;
     let mut annotator = crate::annotate::Annotator::new(config);
-    for f in &s.flips.items {
-        let Some(grey) = greys.get(&f.log_time) else {
-            continue;
-        };
-        let overlay = overlays.remove(&f.log_time).or_else(|| {
-            maps.get(&f.log_time).map(|m| {
+    let mut shot = |t: u64, label: &RewardLabel| -> Option<String> {
+        let grey = greys.get(&t)?;
+        let overlay = overlays.get(&t).cloned().or_else(|| {
+            maps.get(&t).map(|m| {
                 let risk = crate::risk::RiskTracker::new(config).update(m);
-                annotator.annotate(
-                    f.log_time,
-                    sizes.get(&f.log_time).copied(),
-                    m,
-                    &risk,
-                    &f.to.label(),
-                )
+                annotator.annotate(t, sizes.get(&t).copied(), m, &risk, label)
             })
         });
+        Some(thumbnail(grey, overlay.as_ref()))
+    };
+    for f in &s.flips.items {
+        let Some(svg) = shot(f.log_time, &f.to.label()) else {
+            continue;
+        };
         let d = f.to.distance.map_or("-".into(), |d| format!("{d:.1} m"));
         s.thumbs.push(format!(
-            "<div class=\"flip\">{}<p><b>{} at {:.1} s: c_t to {}</b><br>P {:.3}, F_p {} F_c {} F_h {}, R {:.3}, d {d}</p></div>\n",
-            thumbnail(grey, overlay.as_ref()),
+            "<div class=\"flip\">{svg}<p><b>{} at {:.1} s: c_t to {}</b><br>P {:.3}, F_p {} F_c {} F_h {}, R {:.3}, d {d}</p></div>\n",
             escape(&f.episode),
             f.t,
             u8::from(f.to.unsafe_),
@@ -769,6 +782,37 @@ fn pixel_pass(
             f.to.crossing,
             f.to.history,
             f.to.reward,
+        ));
+    }
+    for d in &disagreements {
+        let label = RewardLabel {
+            r#unsafe: d.harl,
+            risk_probability: d.risk_probability,
+            risk_pedestrian: d.risk_pedestrian,
+            risk_crossing: d.risk_crossing,
+            risk_history: d.risk_history,
+            pedestrian_distance_m: d.pedestrian_distance_m,
+            ..RewardLabel::default()
+        };
+        let Some(svg) = shot(d.log_time_ns, &label) else {
+            continue;
+        };
+        let humans: Vec<String> = d
+            .human
+            .iter()
+            .map(|v| v.map_or("-".into(), |v| u8::from(v).to_string()))
+            .collect();
+        s.disagreement_thumbs.push(format!(
+            "<div class=\"flip disagreement\">{svg}<p><b>frame {} (log_time {}): harl {}, annotators {}</b><br>P {:.3}, F_p {} F_c {} F_h {}, d {}</p></div>\n",
+            d.frame,
+            d.log_time_ns,
+            u8::from(d.harl),
+            humans.join(" "),
+            d.risk_probability,
+            d.risk_pedestrian,
+            d.risk_crossing,
+            d.risk_history,
+            d.pedestrian_distance_m.map_or("-".into(), |v| format!("{v:.1} m")),
         ));
     }
     Ok(())
@@ -846,6 +890,50 @@ fn histograms(prefix: &str, hist: &[Vec<u64>; 4], bins: &[Bins; 4]) -> String {
     out + "</div>"
 }
 
+fn human_section(c: &crate::compare::Comparison, thumbs: &[String]) -> String {
+    let cell = |v: Option<f64>, i: crate::compare::Interval| match (v, i) {
+        (Some(v), Some([lo, hi])) => format!("{v:.3} [{lo:.2}, {hi:.2}]"),
+        (Some(v), None) => format!("{v:.3}"),
+        _ => "-".into(),
+    };
+    let mut h = String::from(
+        "<h3>Against human labels</h3><table class=\"human\"><tr><th class=\"l\">annotator</th><th>frames</th><th>tp</th><th>fp</th><th>fn</th><th>tn</th><th>precision</th><th>recall</th><th>F1</th><th>Cohen's kappa</th></tr>",
+    );
+    for a in &c.annotators {
+        h += &format!(
+            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            escape(&a.file),
+            a.frames,
+            a.confusion.tp,
+            a.confusion.fp,
+            a.confusion.fn_,
+            a.confusion.tn,
+            cell(a.precision, a.intervals.precision),
+            cell(a.recall, a.intervals.recall),
+            cell(a.f1, a.intervals.f1),
+            cell(a.cohen_kappa, a.intervals.cohen_kappa),
+        );
+    }
+    h += "</table>";
+    if c.annotators.len() > 1 {
+        h += &format!(
+            "<p>Fleiss' kappa over the {} frames every annotator judged: {} across the annotators, {} with harl as one more rater.</p>",
+            c.fleiss_frames,
+            cell(c.fleiss_kappa, c.fleiss_kappa_interval),
+            cell(c.fleiss_kappa_with_harl, c.fleiss_kappa_with_harl_interval)
+        );
+    }
+    h += &format!(
+        "<p class=\"note\">{} frames with a disagreement; the first {} (95% intervals: block bootstrap, as `harl compare`).</p><div class=\"row\">",
+        c.disagreements.len(),
+        thumbs.len()
+    );
+    for t in thumbs {
+        h += t;
+    }
+    h + "</div>\n"
+}
+
 fn episode_charts(prefix: &str, row: &EpisodeRow, series: &Series) -> String {
     let p = series.points();
     let title = format!(
@@ -910,6 +998,32 @@ fn episode_charts(prefix: &str, row: &EpisodeRow, series: &Series) -> String {
     )
 }
 
+/// harl against those of `humans` that judge frames of `log`; none when none does.
+fn judged(
+    log: &Path,
+    humans: &[crate::compare::Human],
+    config: &Config,
+) -> Result<Option<crate::compare::Comparison>, Error> {
+    // A file judges a log when it names at least one of its labelled frames: try each
+    // alone (a file that names none is an error for compare, not for the report).
+    let mut mine = Vec::new();
+    for h in humans {
+        let one = crate::compare::Bootstrap {
+            resamples: 0,
+            ..crate::compare::Bootstrap::default()
+        };
+        match crate::compare::compare(log, std::slice::from_ref(h), config, one) {
+            Ok(_) => mine.push(h.clone()),
+            Err(Error::Invalid { file, .. }) if file == h.file => {}
+            Err(e) => return Err(e),
+        }
+    }
+    if mine.is_empty() {
+        return Ok(None);
+    }
+    crate::compare::compare(log, &mine, config, crate::compare::Bootstrap::default()).map(Some)
+}
+
 /// `f(0..n)` on up to one thread a core, the results in order.
 fn parallel<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
     let threads = std::thread::available_parallelism()
@@ -941,8 +1055,15 @@ fn parallel<T: Send>(n: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
         .collect()
 }
 
-/// Writes the report of `logs` to `out`.
-pub fn write(logs: &[PathBuf], out: &Path, config: &Config, o: &Options) -> Result<Made, Error> {
+/// Writes the report of `logs` to `out`, with harl against `humans` on every log whose
+/// frames they judge.
+pub fn write(
+    logs: &[PathBuf],
+    humans: &[crate::compare::Human],
+    out: &Path,
+    config: &Config,
+    o: &Options,
+) -> Result<Made, Error> {
     // Logs are read on up to one thread a core; each log's samplers have their own
     // seeded streams, so the page does not depend on the threads.
     let mut scans = Vec::with_capacity(logs.len());
@@ -974,9 +1095,19 @@ pub fn write(logs: &[PathBuf], out: &Path, config: &Config, o: &Options) -> Resu
     });
     // The state sample over all logs: each log's share of it by its frames.
     let total: u64 = scans.iter().map(|s| s.labelled).sum();
-    for s in &mut scans {
+    for (i, (s, log)) in scans.iter_mut().zip(logs).enumerate() {
         let k = ((o.sample as f64) * s.labelled as f64 / total.max(1) as f64).ceil() as usize;
         s.sample.k = k.max(1);
+        // Files keyed by frame index could name frames of any log: they go with the
+        // first log; files keyed by log_time with every log whose frames they name.
+        let mine: Vec<crate::compare::Human> = humans
+            .iter()
+            .filter(|h| i == 0 || h.key == crate::compare::Key::LogTime)
+            .cloned()
+            .collect();
+        if !mine.is_empty() {
+            s.comparison = judged(log, &mine, config)?;
+        }
     }
     let slots: Vec<std::sync::Mutex<Option<Scan>>> = scans
         .into_iter()
@@ -1164,6 +1295,9 @@ pub fn write(logs: &[PathBuf], out: &Path, config: &Config, o: &Options) -> Resu
             h += t;
         }
         h += "</div>\n";
+        if let Some(c) = &s.comparison {
+            h += &human_section(c, &s.disagreement_thumbs);
+        }
     }
     h += "</body></html>\n";
     crate::files::write_atomic(out, h.as_bytes())?;

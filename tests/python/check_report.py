@@ -9,6 +9,8 @@ nothing outside itself; Chromium loads it without console errors; in the DOM Chr
 rendered, every chart is there and holds its data (bars, lines, points), each episode
 shown has its three charts, the thumbnails of c_t flips carry their overlays (from
 /harl/annotations, and drawn from the semantic map for the log without them); the
+crossing fixture's comparison with its two annotators (--human) and its disagreeing
+frames are there; the
 per-log frame counts and unsafe shares equal a count made here with the public mcap
 reader. Saves a screenshot (default target/test-artifacts/report.png). Exit 0, or 1.
 """
@@ -50,7 +52,7 @@ class Figures(HTMLParser):
                 self.depth += 1
             if tag in self.current:
                 self.current[tag] += 1
-        if tag == "div" and a.get("class") == "flip":
+        if tag == "div" and a.get("class") in ("flip", "flip disagreement"):
             self.flips += 1
         if tag == "polygon" and a.get("class") == "overlay":
             self.overlays += 1
@@ -82,7 +84,10 @@ def main():
         sys.exit("check_report: Chromium is not installed (Debian package chromium)")
     fails = []
     with tempfile.TemporaryDirectory() as tmp:
-        logs = []
+        crossing = os.path.join(tmp, "crossing.labelled.mcap")
+        subprocess.run([harl, "label", os.path.join(ROOT, "fixtures", "crossing.mcap"), "-o", crossing, "--quiet"],
+                       check=True)
+        logs = [crossing]
         for name, traffic, annotate in [("a", "high", True), ("b", "low", False)]:
             sim = os.path.join(tmp, f"{name}.mcap")
             subprocess.run([harl, "simulate", "-o", sim, "--episodes", "6", "--seed", "9", "--traffic", traffic,
@@ -91,12 +96,10 @@ def main():
             subprocess.run([harl, "label", sim, "-o", lab, "--quiet"] + (["--annotate"] if annotate else []),
                            check=True)
             logs.append(lab)
-        crossing = os.path.join(tmp, "crossing.labelled.mcap")
-        subprocess.run([harl, "label", os.path.join(ROOT, "fixtures", "crossing.mcap"), "-o", crossing, "--quiet"],
-                       check=True)
-        logs.append(crossing)
         page = os.path.join(tmp, "report.html")
-        subprocess.run([harl, "report", *logs, "-o", page], check=True)
+        human = [os.path.join(ROOT, "fixtures", "human", f) for f in
+                 ["crossing.annotator-a.csv", "crossing.annotator-b.json"]]
+        subprocess.run([harl, "report", *logs, "-o", page, "--human", human[0], "--human", human[1]], check=True)
         html = open(page, encoding="utf-8").read()
 
         # Self-contained: no script, stylesheet, image or frame from anywhere else.
@@ -123,8 +126,8 @@ def main():
         expected = [f"{p}-hist-{t}" for p in ["all", "log0", "log1", "log2"]
                     for t in ["reward", "safety", "efficiency", "smoothness"]]
         expected += ["all-states", "all-state-action"]
-        expected += [f"log{i}-ep{j}-{k}" for i in range(2) for j in range(6) for k in ["risk", "motion", "distance"]]
-        expected += [f"log2-ep0-{k}" for k in ["risk", "motion", "distance"]]
+        expected += [f"log{i}-ep{j}-{k}" for i in (1, 2) for j in range(6) for k in ["risk", "motion", "distance"]]
+        expected += [f"log0-ep0-{k}" for k in ["risk", "motion", "distance"]]
         missing = [n for n in expected if n not in names]
         if missing:
             fails.append(f"charts missing from the rendered page: {missing}")
@@ -138,12 +141,20 @@ def main():
                 fails.append(f"{f['name']}: {have} drawn marks for {f['marks']} data marks")
         if names.get("all-states", {}).get("marks", 0) < 1000:
             fails.append(f"state view: {names.get('all-states')}")
-        if dom.flips < 13 or dom.thumb_images != dom.flips:
+        # The crossing fixture against its two annotators: their table, and its 9
+        # disagreeing frames (tests/views.rs works them out) as thumbnails.
+        section_c = html.split("<h2>" + logs[0])[1].split("<h2>")[0]
+        if (section_c.count('class="flip disagreement"') != 9 or "<td>80</td><td>24</td><td>1</td><td>6</td><td>49</td>"
+                not in section_c or "Fleiss' kappa over the 70 frames" not in section_c):
+            fails.append("the crossing fixture's comparison with its annotators is not on the page")
+        if sum('Against human labels' in part for part in html.split("<h2>")) != 1:
+            fails.append("a comparison on a log the human files do not judge")
+        if dom.flips < 22 or dom.thumb_images != dom.flips:
             fails.append(f"{dom.flips} flip thumbnails with {dom.thumb_images} images")
         if dom.overlays < 10:
             fails.append(f"{dom.overlays} overlay shapes on the thumbnails")
         # Overlays on the thumbnails of the log labelled without --annotate, too.
-        section_b = html.split("<h2>" + logs[1])[1].split("<h2>")[0]
+        section_b = html.split("<h2>" + logs[2])[1].split("<h2>")[0]
         if 'class="overlay"' not in section_b:
             fails.append("no overlays drawn from the semantic map for the log without /harl/annotations")
 
