@@ -972,7 +972,7 @@ fn episode_charts(prefix: &str, row: &EpisodeRow, series: &Series) -> String {
                 q.action * 10.0
             }),
         ],
-        (-10.0f64.min(-vmax * 0.2), vmax.max(10.0)),
+        ((-10.0f64).min(-vmax * 0.2), vmax.max(10.0)),
     );
     let dmax = p
         .iter()
@@ -1253,8 +1253,21 @@ pub fn write(
             s.labelled,
             share(s.unsafe_frames, s.labelled)
         );
-        h += &histograms(&prefix, &s.hist, &bins);
-        h += "<h3>Episodes</h3><table><tr><th class=\"l\">episode</th><th class=\"l\">setting</th><th class=\"l\">outcome</th><th>frames</th><th>unsafe</th><th>c_t flips</th></tr>";
+        if scans.len() > 1 {
+            h += &histograms(&prefix, &s.hist, &bins);
+        }
+        h += &format!(
+            "<details><summary><b>Episodes</b> ({}: {})</summary><table>",
+            s.episodes,
+            escape(
+                &s.outcomes
+                    .iter()
+                    .map(|(k, v)| format!("{v} {k}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        );
+        h += "<tr><th class=\"l\">episode</th><th class=\"l\">setting</th><th class=\"l\">outcome</th><th>frames</th><th>unsafe</th><th>c_t flips</th></tr>";
         for r in &s.rows {
             h += &format!(
                 "<tr><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
@@ -1273,6 +1286,7 @@ pub fn write(
                 s.episodes - s.rows.len() as u64
             );
         }
+        h += "</details>";
         h += &format!(
             "<p class=\"note\">Over time: {} of {} episodes (collisions first).</p>\n",
             s.shown.len(),
