@@ -21,6 +21,7 @@ use crate::proto::foxglove::{
     Color, ImageAnnotations, Point2, PointsAnnotation, TextAnnotation, points_annotation,
 };
 use crate::proto::harl::v1::RewardLabel;
+use crate::risk::blobs::component;
 use crate::risk::{Assessment, Blob, ClassGroups, Level};
 
 /// A vehicle smaller than this share of the image gets no box.
@@ -79,7 +80,7 @@ pub fn image_size(image: &FrameImage) -> Option<(u32, u32)> {
 pub struct Annotator {
     groups: ClassGroups,
     risk: Risk,
-    seen: Vec<bool>,
+    seen: Vec<u32>,
     stack: Vec<u32>,
 }
 
@@ -98,44 +99,32 @@ impl Annotator {
     pub fn vehicles(&mut self, map: &ClassMap) -> Vec<Rect> {
         let n = map.size;
         self.seen.clear();
-        self.seen.resize(n * n, false);
+        self.seen.resize(n * n, 0);
         let min = (MIN_VEHICLE_SHARE * (n * n) as f64).ceil() as u32;
+        let groups = &self.groups;
         let mut found: Vec<(u32, Rect)> = Vec::new();
         for start in 0..n * n {
-            if self.seen[start] || !self.groups.is_vehicle(map.data[start]) {
+            if self.seen[start] != 0 || !groups.is_vehicle(map.data[start]) {
                 continue;
             }
-            let (x0, y0) = ((start % n) as u32, (start / n) as u32);
-            let mut r = Rect {
-                left: x0,
-                top: y0,
-                right: x0,
-                bottom: y0,
-            };
-            let mut pixels = 0u32;
-            self.seen[start] = true;
-            self.stack.clear();
-            self.stack.push(start as u32);
-            while let Some(p) = self.stack.pop() {
-                let p = p as usize;
-                let (x, y) = (p % n, p / n);
-                pixels += 1;
-                r.left = r.left.min(x as u32);
-                r.right = r.right.max(x as u32);
-                r.top = r.top.min(y as u32);
-                r.bottom = r.bottom.max(y as u32);
-                for ny in y.saturating_sub(1)..=(y + 1).min(n - 1) {
-                    for nx in x.saturating_sub(1)..=(x + 1).min(n - 1) {
-                        let q = ny * n + nx;
-                        if !self.seen[q] && self.groups.is_vehicle(map.data[q]) {
-                            self.seen[q] = true;
-                            self.stack.push(q as u32);
-                        }
-                    }
-                }
-            }
-            if pixels >= min {
-                found.push((pixels, r));
+            let c = component(
+                map,
+                start,
+                |class| groups.is_vehicle(class),
+                &mut self.seen,
+                1,
+                &mut self.stack,
+            );
+            if c.pixels >= min {
+                found.push((
+                    c.pixels,
+                    Rect {
+                        left: c.left,
+                        top: c.top,
+                        right: c.right,
+                        bottom: c.bottom,
+                    },
+                ));
             }
         }
         found.sort_by_key(|f| std::cmp::Reverse(f.0));

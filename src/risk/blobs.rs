@@ -254,42 +254,85 @@ impl BlobFinder {
         start: usize,
         generation: u32,
     ) -> Blob {
-        let n = map.size;
-        let (x0, y0) = ((start % n) as u32, (start / n) as u32);
-        let mut blob = Blob {
-            pixels: 0,
-            top: y0,
-            bottom: y0,
-            left: x0,
-            right: x0,
+        let c = component(
+            map,
+            start,
+            |class| groups.of(class) & PEDESTRIAN != 0,
+            &mut self.seen,
+            generation,
+            &mut self.stack,
+        );
+        Blob {
+            pixels: c.pixels,
+            top: c.top,
+            bottom: c.bottom,
+            left: c.left,
+            right: c.right,
             road_below: 0,
             sidewalk_below: 0,
             crossing_below: 0,
             at_bottom_edge: false,
-        };
-        self.seen[start] = generation;
-        self.stack.clear();
-        self.stack.push(start as u32);
-        while let Some(p) = self.stack.pop() {
-            let p = p as usize;
-            let (x, y) = (p % n, p / n);
-            blob.pixels += 1;
-            blob.top = blob.top.min(y as u32);
-            blob.bottom = blob.bottom.max(y as u32);
-            blob.left = blob.left.min(x as u32);
-            blob.right = blob.right.max(x as u32);
-            for ny in y.saturating_sub(1)..=(y + 1).min(n - 1) {
-                for nx in x.saturating_sub(1)..=(x + 1).min(n - 1) {
-                    let q = ny * n + nx;
-                    if self.seen[q] != generation && groups.of(map.data[q]) & PEDESTRIAN != 0 {
-                        self.seen[q] = generation;
-                        self.stack.push(q as u32);
-                    }
+        }
+    }
+}
+
+/// An 8-connected component's size and bounding box (inclusive).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Component {
+    /// Pixels.
+    pub pixels: u32,
+    /// Leftmost column.
+    pub left: u32,
+    /// Highest row.
+    pub top: u32,
+    /// Rightmost column.
+    pub right: u32,
+    /// Lowest row.
+    pub bottom: u32,
+}
+
+/// Grows the 8-connected component of the pixels whose class is a `member` from
+/// `start`, marking each pixel it takes with `mark` in `seen` (one entry a pixel;
+/// pixels already marked are taken as visited). `stack` is scratch space.
+pub fn component(
+    map: &ClassMap,
+    start: usize,
+    member: impl Fn(u8) -> bool,
+    seen: &mut [u32],
+    mark: u32,
+    stack: &mut Vec<u32>,
+) -> Component {
+    let n = map.size;
+    let (x0, y0) = ((start % n) as u32, (start / n) as u32);
+    let mut c = Component {
+        pixels: 0,
+        left: x0,
+        top: y0,
+        right: x0,
+        bottom: y0,
+    };
+    seen[start] = mark;
+    stack.clear();
+    stack.push(start as u32);
+    while let Some(p) = stack.pop() {
+        let p = p as usize;
+        let (x, y) = (p % n, p / n);
+        c.pixels += 1;
+        c.top = c.top.min(y as u32);
+        c.bottom = c.bottom.max(y as u32);
+        c.left = c.left.min(x as u32);
+        c.right = c.right.max(x as u32);
+        for ny in y.saturating_sub(1)..=(y + 1).min(n - 1) {
+            for nx in x.saturating_sub(1)..=(x + 1).min(n - 1) {
+                let q = ny * n + nx;
+                if seen[q] != mark && member(map.data[q]) {
+                    seen[q] = mark;
+                    stack.push(q as u32);
                 }
             }
         }
-        blob
     }
+    c
 }
 
 /// Counts road and sidewalk pixels in the `rows` rows directly below the blob, over its
