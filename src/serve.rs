@@ -206,6 +206,8 @@ struct AppState {
 struct LabelQuery {
     sidecar: bool,
     prefer_model: bool,
+    /// Also write `/harl/annotations` (as `harl label --annotate`).
+    annotate: bool,
     /// The input's name for the metadata record (default `upload.mcap`).
     name: Option<String>,
 }
@@ -513,7 +515,7 @@ async fn label(
         summary: None,
         source,
         write_semantic: false,
-        annotate: false,
+        annotate: q.annotate,
         metadata: BTreeMap::new(),
         write_options,
         allow_empty: false,

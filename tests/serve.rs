@@ -202,18 +202,24 @@ fn a_log_comes_back_labelled_as_harl_label_labels_it() {
     let served = label_messages(&body);
     assert_eq!(served.len(), 80);
     assert_eq!(served, labelled_on_disk(&input, &dir));
-    // Sidecar: only harl's channels.
+    // Sidecar with overlays: only harl's channels, a message of each per frame.
     let (status, _, side, _) = post(
         &server,
-        "/v1/label?sidecar=true",
+        "/v1/label?sidecar=true&annotate=true",
         &std::fs::read(&input).unwrap(),
     );
     assert_eq!(status, 200);
-    let topics: std::collections::BTreeSet<String> = mcap::MessageStream::new(&side)
-        .unwrap()
-        .map(|m| m.unwrap().channel.topic.clone())
-        .collect();
-    assert_eq!(topics.into_iter().collect::<Vec<_>>(), vec!["/harl/reward"]);
+    let mut topics: std::collections::BTreeMap<String, usize> = Default::default();
+    for m in mcap::MessageStream::new(&side).unwrap() {
+        *topics.entry(m.unwrap().channel.topic.clone()).or_default() += 1;
+    }
+    assert_eq!(
+        topics.into_iter().collect::<Vec<_>>(),
+        vec![
+            ("/harl/annotations".to_string(), 80),
+            ("/harl/reward".to_string(), 80)
+        ]
+    );
 
     let (s, text) = get(&server, "/metrics");
     assert_eq!(s, 200);
