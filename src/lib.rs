@@ -28,6 +28,7 @@
 
 pub mod align;
 pub mod annotate;
+pub mod batch;
 pub mod bench;
 pub mod bytes;
 pub mod compare;

@@ -7,6 +7,7 @@
     reason = "paths in tests are UTF-8; a panic is a test failure"
 )]
 
+mod batch;
 mod ros2;
 mod serve;
 mod views;

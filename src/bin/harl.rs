@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use clap::{Parser, Subcommand};
 use harl::pipeline::{LabelOptions, Progress, Quiet, Report};
-use harl::{Config, Error};
+use harl::{Config, Error, ErrorKind};
 
 #[derive(Parser)]
 #[command(
@@ -91,6 +91,45 @@ enum Command {
     Compare(CompareArgs),
     /// Write one self-contained HTML page that shows what harl decided over labelled logs.
     Report(ReportArgs),
+    /// Label one shard of a manifest's inputs (Kubernetes Indexed Jobs, AWS Batch arrays);
+    /// `harl batch report PREFIX` merges the shards' reports.
+    Batch(BatchArgs),
+}
+
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct BatchArgs {
+    #[command(subcommand)]
+    command: Option<BatchCommand>,
+    /// One input a line: a path, a file:// URL, or a directory (every *.mcap under it).
+    #[arg(long, required = true)]
+    manifest: Option<PathBuf>,
+    /// The output prefix: PREFIX/NAME.labelled.mcap, PREFIX/_reports/shard-I-of-N.json.
+    #[arg(long, required = true)]
+    out: Option<PathBuf>,
+    /// This shard (default: JOB_COMPLETION_INDEX, else AWS_BATCH_JOB_ARRAY_INDEX, else 0).
+    #[arg(long)]
+    shard_index: Option<u64>,
+    /// The number of shards (default: HARL_SHARD_COUNT, else AWS_BATCH_JOB_ARRAY_SIZE, else 1).
+    #[arg(long)]
+    shard_count: Option<u64>,
+    #[command(flatten)]
+    setup: Setup,
+    /// Threads for compression and inference (default: the cores).
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(clap::Subcommand)]
+enum BatchCommand {
+    /// Merge the shard reports under PREFIX/_reports into one table.
+    Report {
+        /// The batch run's output prefix.
+        prefix: PathBuf,
+        /// Also write the merged report as JSON to this file.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 #[derive(clap::Args)]
@@ -653,6 +692,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Command::Watch(args) => Ok(watch(args)?),
         Command::Compare(args) => Ok(compare(args)?),
         Command::Report(args) => Ok(report(args)?),
+        Command::Batch(args) => batch(args),
         Command::Quality {
             sim,
             labelled,
@@ -672,6 +712,107 @@ fn run(cli: Cli) -> Result<(), Failure> {
             Ok(())
         }
     }
+}
+
+fn batch(args: BatchArgs) -> Result<(), Failure> {
+    if let Some(BatchCommand::Report { prefix, json }) = args.command {
+        let (found, merged, missing) = harl::batch::merge(&prefix)?;
+        println!(
+            "{}: {found} shard reports of {}{}",
+            prefix.display(),
+            merged.shard_count,
+            if missing.is_empty() {
+                String::new()
+            } else {
+                format!(" (missing: {missing:?})")
+            }
+        );
+        println!(
+            "done {}, skipped {}, failed {}, frames {}, unsafe {:.1}%, longest shard {:.1} s",
+            merged.done.len(),
+            merged.skipped.len(),
+            merged.failed.len(),
+            merged.frames,
+            100.0 * merged.unsafe_frames as f64 / merged.frames.max(1) as f64,
+            merged.wall_s
+        );
+        for f in &merged.failed {
+            println!("failed {}: {}", f.input, f.reason);
+        }
+        if let Some(path) = json {
+            let text = serde_json::to_string_pretty(&merged).expect("a report serializes");
+            harl::files::write_atomic(&path, format!("{text}\n").as_bytes())?;
+        }
+        return Ok(());
+    }
+    let threads = match args.threads {
+        Some(0) => return Err(Error::Usage("--threads must be at least 1".into()).into()),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map_or(1, usize::from),
+    };
+    let shard = harl::batch::Shard::resolve(args.shard_index, args.shard_count, &|k| {
+        std::env::var(k).ok()
+    })?;
+    let (config, source, _) = args.setup.load(threads)?;
+    stop_on_signal();
+    let report = harl::batch::run(&harl::batch::BatchOptions {
+        manifest: args.manifest.unwrap_or_default(),
+        out: args.out.unwrap_or_default(),
+        shard,
+        config,
+        source,
+        threads,
+    })
+    .map_err(|e| match e.kind() {
+        // A write that failed mid-batch is worth a retry of the index.
+        ErrorKind::Output => Failure {
+            message: e.to_string(),
+            kind: ErrorKind::Transient,
+        },
+        _ => e.into(),
+    })?;
+    if report.failed.is_empty() {
+        Ok(())
+    } else {
+        Err(Failure {
+            message: format!(
+                "shard {} of {}: {} of {} inputs failed (listed in the report)",
+                shard.index,
+                shard.count,
+                report.failed.len(),
+                report.failed.len() + report.done.len() + report.skipped.len()
+            ),
+            kind: ErrorKind::BadInput,
+        })
+    }
+}
+
+/// On SIGTERM or SIGINT: remove the item in flight's temporary file and exit 75, so the
+/// engine retries the index and the rerun redoes only what is not done.
+fn stop_on_signal() {
+    let _ = std::thread::Builder::new()
+        .name("harl-signal".into())
+        .spawn(|| {
+            let Ok(rt) = tokio::runtime::Builder::new_current_thread().enable_all().build() else {
+                return;
+            };
+            rt.block_on(async {
+                let Ok(mut term) =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                else {
+                    return;
+                };
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            });
+            if let Some(temp) = harl::batch::IN_FLIGHT.lock().ok().and_then(|f| f.clone()) {
+                let _ = std::fs::remove_file(temp);
+            }
+            eprintln!("harl: error: batch: stopped by a signal; the item in flight left nothing, rerun the shard");
+            std::process::exit(ErrorKind::Transient.exit_code());
+        });
 }
 
 fn report(args: ReportArgs) -> Result<(), Error> {
