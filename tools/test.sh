@@ -9,7 +9,8 @@
 #      an independent recount from the simulator's logs; `--annotate`'s boxes against
 #      an independent reading of the maps (scipy); `harl report`'s page rendered in
 #      headless Chromium (a screenshot left in target/test-artifacts/); the Kubernetes
-#      manifests against the Kubernetes schemas, offline;
+#      manifests against the Kubernetes schemas, offline; the Ray driver on a local Ray
+#      cluster with one worker killed mid-run;
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
 #   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
 #      unit tests and the integration tests on the fixture logs; the trainer's crate.
@@ -46,6 +47,7 @@ python3 tests/python/check_quality.py "$harl"
 python3 tests/python/check_annotations.py "$harl"
 python3 tests/python/check_report.py "$harl" target/test-artifacts/report.png
 python3 tests/python/check_deploy.py
+python3 tests/python/check_ray.py "$harl"
 
 for log in crossing variants; do
   "$harl" label "fixtures/$log.mcap" -o "$out/$log.model.mcap" --quiet \
