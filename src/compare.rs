@@ -689,7 +689,8 @@ fn fmt(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{v:.3}"))
 }
 
-fn fmt_with(v: Option<f64>, i: Interval) -> String {
+/// A figure with its interval, as the table and `harl report` show it: `0.807 [0.55, 1.00]`.
+pub fn fmt_with(v: Option<f64>, i: Interval) -> String {
     match i {
         Some([lo, hi]) => format!("{} [{lo:.2}, {hi:.2}]", fmt(v)),
         None => fmt(v),

@@ -891,11 +891,7 @@ fn histograms(prefix: &str, hist: &[Vec<u64>; 4], bins: &[Bins; 4]) -> String {
 }
 
 fn human_section(c: &crate::compare::Comparison, thumbs: &[String]) -> String {
-    let cell = |v: Option<f64>, i: crate::compare::Interval| match (v, i) {
-        (Some(v), Some([lo, hi])) => format!("{v:.3} [{lo:.2}, {hi:.2}]"),
-        (Some(v), None) => format!("{v:.3}"),
-        _ => "-".into(),
-    };
+    let cell = crate::compare::fmt_with;
     let mut h = String::from(
         "<h3>Against human labels</h3><table class=\"human\"><tr><th class=\"l\">annotator</th><th>frames</th><th>tp</th><th>fp</th><th>fn</th><th>tn</th><th>precision</th><th>recall</th><th>F1</th><th>Cohen's kappa</th></tr>",
     );
