@@ -143,16 +143,12 @@ fn local(line: &str) -> &str {
 fn list_dir(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
     for entry in std::fs::read_dir(dir)? {
         let path = entry?.path();
-        let name = path
+        let hidden = path
             .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        if name.starts_with('.') {
-            continue;
-        }
-        if path.is_dir() {
+            .is_some_and(|n| n.to_string_lossy().starts_with('.'));
+        if path.is_dir() && !hidden {
             list_dir(&path, out)?;
-        } else if name.ends_with(".mcap") && !name.ends_with(".labelled.mcap") {
+        } else if crate::watch::is_candidate(&path) {
             out.push(path);
         }
     }
@@ -192,7 +188,7 @@ pub fn items(manifest: &Path) -> Result<Vec<PathBuf>, Error> {
     out.dedup();
     let mut names: BTreeMap<String, &PathBuf> = BTreeMap::new();
     for p in &out {
-        let name = output_name(p);
+        let name = crate::watch::labelled_name(p);
         if let Some(first) = names.insert(name.clone(), p) {
             return Err(Error::Usage(format!(
                 "{file}: `{}` and `{}` would both be written to {name}: expected inputs with distinct file names",
@@ -202,15 +198,6 @@ pub fn items(manifest: &Path) -> Result<Vec<PathBuf>, Error> {
         }
     }
     Ok(out)
-}
-
-/// `NAME.labelled.mcap` of `.../NAME.mcap`.
-pub fn output_name(input: &Path) -> String {
-    let stem = input
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    format!("{stem}.labelled.mcap")
 }
 
 fn line(value: serde_json::Value) {
@@ -246,7 +233,7 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        let output = o.out.join(output_name(input));
+        let output = o.out.join(crate::watch::labelled_name(input));
         if crate::watch::already_done(&output, &name, &o.config) {
             line(
                 serde_json::json!({"input": shown, "output": output.display().to_string(), "status": "skipped"}),
@@ -255,11 +242,7 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
             continue;
         }
         if let Ok(mut f) = IN_FLIGHT.lock() {
-            *f = Some(output.with_file_name(format!(
-                ".{}.harl-{}.tmp",
-                output_name(input),
-                std::process::id()
-            )));
+            *f = crate::files::AtomicFile::temp_for(&output);
         }
         let item = Instant::now();
         let result = crate::files::open_input(&shown).and_then(|stream| {

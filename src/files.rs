@@ -21,14 +21,8 @@ pub struct AtomicFile {
 impl AtomicFile {
     /// Creates the temporary file beside `target`.
     pub fn create(target: &Path) -> Result<(Self, File), Error> {
-        let name = target
-            .file_name()
+        let temp = Self::temp_for(target)
             .ok_or_else(|| Error::Usage(format!("{}: not a file name", target.display())))?;
-        let temp = target.with_file_name(format!(
-            ".{}.harl-{}.tmp",
-            name.to_string_lossy(),
-            std::process::id()
-        ));
         let file = File::create(&temp).map_err(|e| Error::Write {
             file: target.display().to_string(),
             message: e.to_string(),
@@ -41,6 +35,17 @@ impl AtomicFile {
             },
             file,
         ))
+    }
+
+    /// The temporary file this process writes for `target`: `.NAME.harl-PID.tmp` beside
+    /// it; none when `target` has no file name.
+    pub fn temp_for(target: &Path) -> Option<PathBuf> {
+        let name = target.file_name()?;
+        Some(target.with_file_name(format!(
+            ".{}.harl-{}.tmp",
+            name.to_string_lossy(),
+            std::process::id()
+        )))
     }
 
     /// Flushes `file` to disk and renames it to the target.

@@ -41,15 +41,21 @@ pub struct WatchOptions {
 pub fn output_for(src: &Path, dst: &Path, input: &Path) -> PathBuf {
     let rel = input.strip_prefix(src).unwrap_or(input);
     let mut out = dst.join(rel);
-    let stem = out
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    out.set_file_name(format!("{stem}.labelled.mcap"));
+    out.set_file_name(labelled_name(&out));
     out
 }
 
-fn is_candidate(path: &Path) -> bool {
+/// `NAME.labelled.mcap` of `.../NAME.mcap`.
+pub fn labelled_name(input: &Path) -> String {
+    let stem = input
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    format!("{stem}.labelled.mcap")
+}
+
+/// A recording to label: `*.mcap`, not hidden, not one of harl's outputs.
+pub fn is_candidate(path: &Path) -> bool {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy())
