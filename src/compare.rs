@@ -503,8 +503,36 @@ pub struct Comparison {
     pub disagreements: Vec<Disagreement>,
 }
 
-/// Compares the labels of `labelled` (the reward topic of `config`) with `humans`.
+/// Compares the labels of `labelled` (the reward topic of `config`) with `humans`; a
+/// file that names none of the log's labelled frames is bad input.
 pub fn compare(
+    labelled: &Path,
+    humans: &[Human],
+    config: &Config,
+    bootstrap: Bootstrap,
+) -> Result<Comparison, Error> {
+    let c = tally(labelled, humans, config, bootstrap)?;
+    for (h, a) in humans.iter().zip(&c.annotators) {
+        if a.frames == 0 {
+            let what = match h.key {
+                Key::LogTime => "the log_time of a labelled frame",
+                Key::Frame => "a labelled frame's index",
+            };
+            return Err(invalid(
+                &h.file,
+                format!(
+                    "expected judgments of {}'s frames ({what}), found none of its {} labelled frames",
+                    c.log, c.labelled_frames
+                ),
+            ));
+        }
+    }
+    Ok(c)
+}
+
+/// [`compare`] without its check that every file names some frame of the log: an
+/// annotator that names none has 0 `frames`.
+pub fn tally(
     labelled: &Path,
     humans: &[Human],
     config: &Config,
@@ -577,21 +605,6 @@ pub fn compare(
             hint: " (a log written by `harl label`)",
         });
     }
-    for (h, f) in humans.iter().zip(&found) {
-        if *f == 0 {
-            let what = match h.key {
-                Key::LogTime => "the log_time of a labelled frame",
-                Key::Frame => "a labelled frame's index",
-            };
-            return Err(invalid(
-                &h.file,
-                format!(
-                    "expected judgments of {log}'s frames ({what}), found none of its {frame} labelled frames"
-                ),
-            ));
-        }
-    }
-
     let mut total = Block::new(n);
     for b in &blocks {
         total.plus(b);

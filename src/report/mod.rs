@@ -1000,24 +1000,23 @@ fn judged(
     humans: &[crate::compare::Human],
     config: &Config,
 ) -> Result<Option<crate::compare::Comparison>, Error> {
-    // A file judges a log when it names at least one of its labelled frames: try each
-    // alone (a file that names none is an error for compare, not for the report).
-    let mut mine = Vec::new();
-    for h in humans {
-        let one = crate::compare::Bootstrap {
-            resamples: 0,
-            ..crate::compare::Bootstrap::default()
-        };
-        match crate::compare::compare(log, std::slice::from_ref(h), config, one) {
-            Ok(_) => mine.push(h.clone()),
-            Err(Error::Invalid { file, .. }) if file == h.file => {}
-            Err(e) => return Err(e),
-        }
+    // A file judges a log when it names at least one of its labelled frames. One pass
+    // with every file; a second only when some named none (they would leave Fleiss'
+    // kappa without frames all judged).
+    let all = crate::compare::tally(log, humans, config, crate::compare::Bootstrap::default())?;
+    if all.annotators.iter().all(|a| a.frames > 0) {
+        return Ok(Some(all));
     }
+    let mine: Vec<crate::compare::Human> = humans
+        .iter()
+        .zip(&all.annotators)
+        .filter(|(_, a)| a.frames > 0)
+        .map(|(h, _)| h.clone())
+        .collect();
     if mine.is_empty() {
         return Ok(None);
     }
-    crate::compare::compare(log, &mine, config, crate::compare::Bootstrap::default()).map(Some)
+    crate::compare::tally(log, &mine, config, crate::compare::Bootstrap::default()).map(Some)
 }
 
 /// `f(0..n)` on up to one thread a core, the results in order.
