@@ -22,7 +22,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 use crate::error::Error;
-use crate::mcap_io::{Item, RecordReader};
 use crate::proto::harl::v1::{Actors, Episode, actor, episode};
 
 /// What "needs yielding" means (`[quality]` of the configuration).
@@ -177,35 +176,15 @@ type OnMessage<'a> = dyn FnMut(usize, u64, &str, &[u8]) -> Result<(), Error> + '
 
 /// Every message of the channels on `topics` in a log.
 pub(crate) fn for_each(path: &Path, topics: &[&str], f: &mut OnMessage<'_>) -> Result<(), Error> {
-    let file = path.display().to_string();
-    let input = std::fs::File::open(path).map_err(|source| Error::Open {
-        file: file.clone(),
-        source,
-    })?;
-    let mut reader = RecordReader::new(std::io::BufReader::new(input));
-    let mut channels: HashMap<u16, (usize, String)> = HashMap::new();
-    loop {
-        match reader.next_item() {
-            Ok(None) => return Ok(()),
-            Err(source) => return Err(Error::Read { file, source }),
-            Ok(Some(Item::Channel {
-                id,
-                topic,
-                message_encoding,
-                ..
-            })) => {
-                if let Some(i) = topics.iter().position(|t| *t == topic) {
-                    channels.insert(id, (i, message_encoding));
-                }
+    crate::mcap_io::walk::each(path, &mut |r| match r {
+        crate::mcap_io::walk::Record::Message(c, t, data) => {
+            match topics.iter().position(|x| *x == c.topic) {
+                Some(i) => f(i, t, &c.encoding, data),
+                None => Ok(()),
             }
-            Ok(Some(Item::Message { header, data })) => {
-                if let Some((i, enc)) = channels.get(&header.channel_id) {
-                    f(*i, header.log_time, enc, &data)?;
-                }
-            }
-            Ok(Some(_)) => {}
         }
-    }
+        _ => Ok(()),
+    })
 }
 
 /// The truth of one frame from the actors.

@@ -8,6 +8,7 @@ pub mod reader;
 pub mod records;
 pub mod summary;
 pub mod verbatim;
+pub mod walk;
 pub mod writer;
 
 pub use options::write_options;

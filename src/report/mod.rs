@@ -22,7 +22,7 @@ pub mod series;
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+
 use std::time::Instant;
 
 use base64::Engine as _;
@@ -30,9 +30,9 @@ use plotters::style::RGBColor;
 use prost::Message as _;
 
 use crate::config::Config;
-use crate::decode::{ChannelDecoder, Decoded, Role, Schema};
+use crate::decode::{ChannelDecoder, Decoded, Role};
 use crate::error::Error;
-use crate::mcap_io::{Item, RecordReader};
+use crate::mcap_io::walk::{Record, each};
 use crate::proto::foxglove::ImageAnnotations;
 use crate::proto::harl::v1::{Episode, RewardLabel, episode};
 use crate::sim::rng::Rng;
@@ -203,14 +203,6 @@ impl<T> Reservoir<T> {
     }
 }
 
-/// One log's channels the report reads.
-#[derive(Debug, Clone)]
-struct Chan {
-    topic: String,
-    encoding: String,
-    schema: Option<Schema>,
-}
-
 /// Everything kept of one log.
 struct Scan {
     file: String,
@@ -239,67 +231,6 @@ fn bad(file: &str, what: String) -> Error {
         file: file.to_string(),
         what,
     }
-}
-
-/// Every record of a log, with the channel of each message.
-fn each(path: &Path, f: &mut dyn FnMut(Record<'_>) -> Result<(), Error>) -> Result<(), Error> {
-    let file = path.display().to_string();
-    let input = std::fs::File::open(path).map_err(|source| Error::Open {
-        file: file.clone(),
-        source,
-    })?;
-    let mut reader = RecordReader::new(std::io::BufReader::with_capacity(1 << 20, input));
-    let mut schemas: HashMap<u16, Schema> = HashMap::new();
-    let mut channels: HashMap<u16, Chan> = HashMap::new();
-    loop {
-        match reader.next_item() {
-            Ok(None) => return Ok(()),
-            Err(source) => return Err(Error::Read { file, source }),
-            Ok(Some(Item::Schema {
-                id,
-                name,
-                encoding,
-                data,
-            })) => {
-                schemas.insert(
-                    id,
-                    Schema {
-                        name,
-                        encoding,
-                        data,
-                    },
-                );
-            }
-            Ok(Some(Item::Channel {
-                id,
-                schema_id,
-                topic,
-                message_encoding,
-                ..
-            })) => {
-                let chan = Chan {
-                    topic,
-                    encoding: message_encoding,
-                    schema: schemas.get(&schema_id).cloned(),
-                };
-                f(Record::Channel(&chan))?;
-                channels.insert(id, chan);
-            }
-            Ok(Some(Item::Message { header, data })) => {
-                if let Some(chan) = channels.get(&header.channel_id) {
-                    f(Record::Message(chan, header.log_time, &data))?;
-                }
-            }
-            Ok(Some(Item::Metadata { name, metadata })) => f(Record::Metadata(&name, &metadata))?,
-            Ok(Some(_)) => {}
-        }
-    }
-}
-
-enum Record<'a> {
-    Channel(&'a Chan),
-    Message(&'a Chan, u64, &'a Arc<[u8]>),
-    Metadata(&'a str, &'a BTreeMap<String, String>),
 }
 
 const EPISODE_TOPIC: &str = "/sim/episode";
