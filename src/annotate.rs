@@ -254,24 +254,14 @@ impl Annotator {
 mod tests {
     use super::*;
 
-    fn rect(map: &mut ClassMap, x0: usize, y0: usize, w: usize, h: usize, class: u8) {
-        let size = map.size;
-        let data = map.data.make_mut();
-        for y in y0..y0 + h {
-            for x in x0..x0 + w {
-                data[y * size + x] = class;
-            }
-        }
-    }
-
     #[test]
     fn vehicles_are_components_of_one_percent_or_more() {
         let mut a = Annotator::new(&Config::default());
         let mut m = ClassMap::filled(100, 1);
-        rect(&mut m, 10, 10, 20, 10, 14); // 200 px
-        rect(&mut m, 30, 20, 5, 5, 15); // touches the first diagonally: one component
-        rect(&mut m, 60, 60, 9, 11, 16); // 99 px: under 1% of 10,000
-        rect(&mut m, 80, 80, 10, 10, 19); // 100 px
+        m.paint(10, 10, 20, 10, 14); // 200 px
+        m.paint(30, 20, 5, 5, 15); // touches the first diagonally: one component
+        m.paint(60, 60, 9, 11, 16); // 99 px: under 1% of 10,000
+        m.paint(80, 80, 10, 10, 19); // 100 px
         let v = a.vehicles(&m);
         assert_eq!(
             v,
@@ -297,7 +287,7 @@ mod tests {
         let config = Config::default();
         let mut tracker = crate::risk::RiskTracker::new(&config);
         let mut m = ClassMap::filled(224, 2);
-        rect(&mut m, 100, 50, 8, 20, 12); // on the sidewalk, rows 50..=69
+        m.paint(100, 50, 8, 20, 12); // on the sidewalk, rows 50..=69
         let risk = tracker.update(&m);
         let label = RewardLabel::default();
         let a = Annotator::new(&config).annotate(7, Some((448, 112)), &m, &risk, &label);

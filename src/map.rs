@@ -21,6 +21,19 @@ impl ClassMap {
         }
     }
 
+    /// Paints the `w` x `h` rectangle at (`x0`, `y0`) with `class` (tests draw scenes
+    /// with it).
+    #[cfg(test)]
+    pub(crate) fn paint(&mut self, x0: usize, y0: usize, w: usize, h: usize, class: u8) {
+        let size = self.size;
+        let data = self.data.make_mut();
+        for y in y0..y0 + h {
+            for x in x0..x0 + w {
+                data[y * size + x] = class;
+            }
+        }
+    }
+
     /// Brings a `width` x `height` image of class ids (rows `step` bytes apart) to
     /// `size` x `size` by nearest-neighbour sampling: destination pixel (x, y) takes
     /// source pixel (floor(x * width / size), floor(y * height / size)).

@@ -364,16 +364,6 @@ mod tests {
         ClassGroups::new(&Classes::default())
     }
 
-    fn rect(map: &mut ClassMap, x0: usize, y0: usize, w: usize, h: usize, class: u8) {
-        let size = map.size;
-        let data = map.data.make_mut();
-        for y in y0..y0 + h {
-            for x in x0..x0 + w {
-                data[y * size + x] = class;
-            }
-        }
-    }
-
     fn scan(map: &ClassMap) -> Scene {
         BlobFinder::default().scan(map, &groups(), 12, 10)
     }
@@ -393,8 +383,8 @@ mod tests {
     #[test]
     fn blobs_below_min_pixels_are_ignored() {
         let mut m = ClassMap::filled(32, 1);
-        rect(&mut m, 2, 2, 11, 1, 12); // 11 pixels
-        rect(&mut m, 20, 2, 3, 4, 12); // 12 pixels
+        m.paint(2, 2, 11, 1, 12); // 11 pixels
+        m.paint(20, 2, 3, 4, 12); // 12 pixels
         let s = scan(&m);
         assert_eq!(s.blobs.len(), 1);
         assert_eq!(s.blobs[0].left, 20);
@@ -403,29 +393,29 @@ mod tests {
     #[test]
     fn surface_band_decides_road_or_sidewalk() {
         let mut m = ClassMap::filled(64, 2); // all sidewalk
-        rect(&mut m, 10, 10, 4, 10, 12); // pedestrian rows 10..=19, cols 10..=13
-        rect(&mut m, 10, 20, 4, 6, 1); // 6 rows of road directly below, then sidewalk
+        m.paint(10, 10, 4, 10, 12); // pedestrian rows 10..=19, cols 10..=13
+        m.paint(10, 20, 4, 6, 1); // 6 rows of road directly below, then sidewalk
         let s = scan(&m);
         let b = s.blobs[0];
         assert_eq!((b.road_below, b.sidewalk_below), (24, 16));
         assert!(b.on_road());
         // Road markings and the crossing count as road surface.
-        rect(&mut m, 10, 20, 4, 6, 24);
+        m.paint(10, 20, 4, 6, 24);
         assert!(scan(&m).blobs[0].on_road());
-        rect(&mut m, 10, 20, 4, 4, 1); // 4 road rows vs 6 sidewalk rows
-        rect(&mut m, 10, 24, 4, 6, 2);
+        m.paint(10, 20, 4, 4, 1); // 4 road rows vs 6 sidewalk rows
+        m.paint(10, 24, 4, 6, 2);
         assert!(!scan(&m).blobs[0].on_road());
     }
 
     #[test]
     fn band_is_clipped_and_bottom_row_is_in_front() {
         let mut m = ClassMap::filled(32, 2);
-        rect(&mut m, 4, 20, 3, 9, 12); // bottom row 28: 3 rows left below
-        rect(&mut m, 4, 29, 3, 3, 1);
+        m.paint(4, 20, 3, 9, 12); // bottom row 28: 3 rows left below
+        m.paint(4, 29, 3, 3, 1);
         let b = scan(&m).blobs[0];
         assert_eq!((b.road_below, b.sidewalk_below), (9, 0));
         let mut m = ClassMap::filled(32, 2);
-        rect(&mut m, 4, 22, 3, 10, 12); // reaches the last row
+        m.paint(4, 22, 3, 10, 12); // reaches the last row
         let b = scan(&m).blobs[0];
         assert!(b.at_bottom_edge && b.on_road());
     }
@@ -433,9 +423,9 @@ mod tests {
     #[test]
     fn counts_crossing_and_vehicle_pixels() {
         let mut m = ClassMap::filled(32, 1);
-        rect(&mut m, 0, 0, 10, 5, 27);
-        rect(&mut m, 0, 10, 4, 4, 14);
-        rect(&mut m, 10, 10, 2, 2, 19);
+        m.paint(0, 0, 10, 5, 27);
+        m.paint(0, 10, 4, 4, 14);
+        m.paint(10, 10, 2, 2, 19);
         let s = scan(&m);
         assert_eq!(
             (s.crossing_pixels, s.vehicle_pixels, s.total_pixels),
@@ -448,7 +438,7 @@ mod tests {
     fn finder_is_reusable_across_frames() {
         let mut f = BlobFinder::default();
         let mut m = ClassMap::filled(16, 1);
-        rect(&mut m, 2, 2, 4, 4, 12);
+        m.paint(2, 2, 4, 4, 12);
         assert_eq!(f.scan(&m, &groups(), 12, 10).blobs.len(), 1);
         assert_eq!(f.scan(&m, &groups(), 12, 10).blobs.len(), 1);
         assert!(
