@@ -5,8 +5,9 @@
 FROM rust:1.95-slim-bookworm AS build
 WORKDIR /src
 COPY . .
-# The dist profile: thin LTO and 4 codegen units (README, "Build profiles").
-RUN cargo build --profile dist --locked --bins
+# The dist profile: thin LTO and 4 codegen units (README, "Build profiles"); with the
+# `cloud` feature, so that jobs read and write buckets (README, "Object storage").
+RUN cargo build --profile dist --locked --bins --features cloud
 
 # onnxruntime's library, taken out of the wheel the tests use (no other download).
 FROM python:3.11-slim-bookworm AS ort
@@ -15,7 +16,7 @@ RUN pip download --no-deps --only-binary=:all: --dest /wheels onnxruntime==1.32.
 
 FROM debian:bookworm-slim
 RUN apt-get update \
- && apt-get install -y --no-install-recommends libstdc++6 \
+ && apt-get install -y --no-install-recommends libstdc++6 ca-certificates \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 harl
 COPY --from=build /src/target/dist/harl /usr/local/bin/harl

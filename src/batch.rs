@@ -1,9 +1,9 @@
 //! `harl batch --manifest MANIFEST --out PREFIX [--shard-index I --shard-count N]`: one
 //! shard of a batch run, as a Kubernetes Indexed Job or an AWS Batch array job runs it.
 //!
-//! The manifest holds one input a line (a path or `file://` URL; a directory, or a line
-//! ending in `/`, stands for every `*.mcap` under it; blank lines and `#` comments are
-//! skipped). The list is sorted and deduplicated, and shard I takes items i % N == I.
+//! The manifest (a file or an object) holds one input a line (a path, a `file://` URL or
+//! an object URL; a directory, or a line ending in `/`, stands for every `*.mcap` under
+//! it, or under that prefix; blank lines and `#` comments are skipped). The list is sorted and deduplicated, and shard I takes items i % N == I.
 //! Input `.../NAME.mcap` goes to `PREFIX/NAME.labelled.mcap`; an output whose `harl`
 //! metadata names the same input, version and configuration hash is skipped, so a
 //! rerun after a crash does the rest and nothing twice. Each item is one JSON line on
@@ -14,10 +14,12 @@
 //! the shard went on); 75 interrupted (SIGTERM, SIGINT) or a failure worth a retry: the
 //! item in flight leaves nothing, and the report is not written.
 //!
-//! Object storage prefixes and inputs (`s3://` and its peers) are not read yet.
+//! PREFIX, inputs and the manifest may each be local or in a bucket (`s3://`, `gs://`,
+//! `az://`, with the `cloud` feature): the skip reads an object's metadata by ranged
+//! reads, outputs are multipart uploads aborted on failure or SIGTERM.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -27,6 +29,7 @@ use crate::config::Config;
 use crate::error::{Error, ErrorKind};
 use crate::pipeline::{LabelOptions, Quiet};
 use crate::segment::Source;
+use crate::storage::Location;
 
 /// Which shard this process is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -122,10 +125,10 @@ pub struct Failed {
 
 /// What `harl batch` runs with.
 pub struct BatchOptions {
-    /// The manifest file.
-    pub manifest: PathBuf,
-    /// The output prefix (a directory).
-    pub out: PathBuf,
+    /// The manifest file or object.
+    pub manifest: Location,
+    /// The output prefix (a directory or an object prefix).
+    pub out: Location,
     /// This process's shard.
     pub shard: Shard,
     /// The configuration.
@@ -136,199 +139,194 @@ pub struct BatchOptions {
     pub threads: usize,
 }
 
-fn local(line: &str) -> &str {
-    line.strip_prefix("file://").unwrap_or(line)
-}
-
-fn list_dir(dir: &Path, out: &mut Vec<PathBuf>) -> std::io::Result<()> {
-    for entry in std::fs::read_dir(dir)? {
-        let path = entry?.path();
-        let hidden = path
-            .file_name()
-            .is_some_and(|n| n.to_string_lossy().starts_with('.'));
-        if path.is_dir() && !hidden {
-            list_dir(&path, out)?;
-        } else if crate::watch::is_candidate(&path) {
-            out.push(path);
-        }
-    }
-    Ok(())
-}
-
 /// The manifest's inputs, sorted and deduplicated, with the output name of each
 /// checked to be unique.
-pub fn items(manifest: &Path) -> Result<Vec<PathBuf>, Error> {
-    let file = manifest.display().to_string();
-    let text = std::fs::read_to_string(manifest).map_err(|source| Error::Open {
-        file: file.clone(),
-        source,
-    })?;
+pub fn items(manifest: &Location) -> Result<Vec<Location>, Error> {
+    let file = manifest.to_string();
+    let text = manifest.read_to_string()?;
     let mut out = Vec::new();
     for (n, raw) in text.lines().enumerate() {
         let line = raw.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        if line.contains("://") && !line.starts_with("file://") {
-            return Err(Error::Usage(format!(
-                "{file}: line {}: expected a path or a file:// URL, found `{line}` (object storage is not supported yet)",
-                n + 1
-            )));
-        }
-        let path = PathBuf::from(local(line));
-        if line.ends_with('/') || path.is_dir() {
-            list_dir(&path, &mut out).map_err(|e| {
-                Error::Usage(format!("{file}: line {}: cannot list `{line}`: {e}", n + 1))
-            })?;
+        let at = |what: String| Error::Usage(format!("{file}: line {}: {what}", n + 1));
+        let item = Location::parse(line).map_err(|e| at(e.to_string()))?;
+        let is_dir = line.ends_with('/') || item.as_local().is_some_and(Path::is_dir);
+        if is_dir {
+            out.extend(
+                item.list_logs()
+                    .map_err(|e| at(format!("cannot list `{line}`: {e}")))?,
+            );
         } else {
-            out.push(path);
+            out.push(item);
         }
     }
     out.sort();
     out.dedup();
-    let mut names: BTreeMap<String, &PathBuf> = BTreeMap::new();
+    let mut names: BTreeMap<String, &Location> = BTreeMap::new();
     for p in &out {
-        let name = crate::watch::labelled_name(p);
+        let name = labelled_name(p);
         if let Some(first) = names.insert(name.clone(), p) {
             return Err(Error::Usage(format!(
-                "{file}: `{}` and `{}` would both be written to {name}: expected inputs with distinct file names",
-                first.display(),
-                p.display()
+                "{file}: `{first}` and `{p}` would both be written to {name}: expected inputs with distinct file names"
             )));
         }
     }
     Ok(out)
 }
 
+/// `NAME.labelled.mcap` of `.../NAME.mcap`.
+fn labelled_name(input: &Location) -> String {
+    crate::watch::labelled_name(Path::new(&input.file_name()))
+}
+
 fn line(value: serde_json::Value) {
     println!("{value}");
 }
 
-/// The temporary file of the item in flight, removed if the shard is stopped.
-pub static IN_FLIGHT: std::sync::Mutex<Option<PathBuf>> = std::sync::Mutex::new(None);
+/// The item in flight's temporary file or upload, removed or aborted if the shard is
+/// stopped.
+pub static IN_FLIGHT: std::sync::Mutex<Option<crate::files::Pending>> = std::sync::Mutex::new(None);
 
 /// Runs one shard. Errors that end the shard early come back as errors (exit 2 or 75);
 /// bad items are in the report, and the caller exits 3 when there are any.
 pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
     let started = Instant::now();
     let all = items(&o.manifest)?;
-    let mine: Vec<&PathBuf> = all
+    let mine: Vec<&Location> = all
         .iter()
         .enumerate()
         .filter(|(i, _)| *i as u64 % o.shard.count == o.shard.index)
         .map(|(_, p)| p)
         .collect();
-    std::fs::create_dir_all(o.out.join("_reports")).map_err(|e| Error::Write {
-        file: o.out.display().to_string(),
-        message: e.to_string(),
-    })?;
+    if let Some(dir) = o.out.as_local() {
+        std::fs::create_dir_all(dir.join("_reports")).map_err(|e| Error::Write {
+            file: dir.display().to_string(),
+            message: e.to_string(),
+        })?;
+    }
     let mut report = ShardReport {
         shard_index: o.shard.index,
         shard_count: o.shard.count,
         ..ShardReport::default()
     };
-    for input in mine {
-        let shown = input.display().to_string();
-        let name = input
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let output = o.out.join(crate::watch::labelled_name(input));
-        if crate::watch::already_done(&output, &name, &o.config) {
-            line(
-                serde_json::json!({"input": shown, "output": output.display().to_string(), "status": "skipped"}),
-            );
-            report.skipped.push(shown);
-            continue;
-        }
-        if let Ok(mut f) = IN_FLIGHT.lock() {
-            *f = crate::files::AtomicFile::temp_for(&output);
-        }
-        let item = Instant::now();
-        let result = crate::files::open_input(&shown).and_then(|stream| {
-            let options = LabelOptions {
-                config: o.config.clone(),
-                sidecar: false,
-                recover: false,
-                input_name: name.clone(),
-                summary: None,
-                source: o.source.clone(),
-                write_semantic: false,
-                annotate: false,
-                metadata: BTreeMap::new(),
-                write_options: crate::mcap_io::write_options(&o.config.output, o.threads),
-                allow_empty: false,
-            };
-            crate::files::label_paths(
-                stream,
-                &output.display().to_string(),
-                options,
-                Arc::new(Quiet),
-            )
-        });
-        if let Ok(mut f) = IN_FLIGHT.lock() {
-            *f = None;
-        }
-        match result {
-            Ok(r) => {
-                line(serde_json::json!({
-                    "input": shown, "output": output.display().to_string(), "status": "done",
-                    "frames": r.frames, "unsafe_frames": r.unsafe_frames, "seconds": item.elapsed().as_secs_f64(),
-                }));
-                report.frames += r.frames;
-                report.unsafe_frames += r.unsafe_frames;
-                report.done.push(shown);
-            }
-            Err(e) if e.kind() == ErrorKind::BadInput => {
-                line(
-                    serde_json::json!({"input": shown, "status": "failed", "exit": 3, "reason": e.to_string()}),
-                );
-                report.failed.push(Failed {
-                    input: shown,
-                    reason: e.to_string(),
-                    exit: 3,
-                });
-            }
-            Err(e) => return Err(e),
-        }
+    // The next item's skip check and opening (for an object: HEAD, the ranged summary
+    // reads, the body's first bytes) run ahead on a thread of their own while this item
+    // is labelled, so a store's round trips do not add up item after item.
+    struct Next {
+        shown: String,
+        name: String,
+        output: Location,
+        opened: Option<Result<crate::files::Input, Error>>,
     }
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Next>(1);
+    let (prefix, config) = (&o.out, &o.config);
+    std::thread::scope(|scope| -> Result<(), Error> {
+        scope.spawn(move || {
+            for input in mine {
+                let name = input.file_name();
+                let output = prefix.join(&labelled_name(input));
+                let shown = input.to_string();
+                let opened = (!crate::watch::done_by(output.harl_metadata(), &name, config))
+                    .then(|| crate::files::open_input(&shown));
+                let next = Next {
+                    shown,
+                    name,
+                    output,
+                    opened,
+                };
+                if tx.send(next).is_err() {
+                    return;
+                }
+            }
+        });
+        for next in rx {
+            let Next {
+                shown,
+                name,
+                output,
+                opened,
+            } = next;
+            let Some(opened) = opened else {
+                line(
+                    serde_json::json!({"input": shown, "output": output.to_string(), "status": "skipped"}),
+                );
+                report.skipped.push(shown);
+                continue;
+            };
+            let item = Instant::now();
+            let result = opened.and_then(|stream| {
+                let options = LabelOptions {
+                    config: o.config.clone(),
+                    sidecar: false,
+                    recover: false,
+                    input_name: name.clone(),
+                    summary: None,
+                    source: o.source.clone(),
+                    write_semantic: false,
+                    annotate: false,
+                    metadata: BTreeMap::new(),
+                    write_options: crate::mcap_io::write_options(&o.config.output, o.threads),
+                    allow_empty: false,
+                };
+                let (out, sink) = crate::files::Output::create(&output.to_string())?;
+                if let Ok(mut f) = IN_FLIGHT.lock() {
+                    *f = out.pending();
+                }
+                crate::files::label_to(stream, out, sink, options, Arc::new(Quiet))
+            });
+            if let Ok(mut f) = IN_FLIGHT.lock() {
+                *f = None;
+            }
+            match result {
+                Ok(r) => {
+                    line(serde_json::json!({
+                        "input": shown, "output": output.to_string(), "status": "done",
+                        "frames": r.frames, "unsafe_frames": r.unsafe_frames, "seconds": item.elapsed().as_secs_f64(),
+                    }));
+                    report.frames += r.frames;
+                    report.unsafe_frames += r.unsafe_frames;
+                    report.done.push(shown);
+                }
+                Err(e) if e.kind() == ErrorKind::BadInput => {
+                    line(
+                        serde_json::json!({"input": shown, "status": "failed", "exit": 3, "reason": e.to_string()}),
+                    );
+                    report.failed.push(Failed {
+                        input: shown,
+                        reason: e.to_string(),
+                        exit: 3,
+                    });
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(())
+    })?;
     report.wall_s = started.elapsed().as_secs_f64();
-    let path = o
-        .out
-        .join("_reports")
-        .join(format!("shard-{}-of-{}.json", o.shard.index, o.shard.count));
+    let path = o.out.join(&format!(
+        "_reports/shard-{}-of-{}.json",
+        o.shard.index, o.shard.count
+    ));
     let text = serde_json::to_string_pretty(&report).expect("a report serializes");
-    crate::files::write_atomic(&path, format!("{text}\n").as_bytes())?;
+    path.write_whole(format!("{text}\n").as_bytes())?;
     Ok(report)
 }
 
 /// The shard reports under `PREFIX/_reports`, merged: (reports found, the merged
 /// report, shard indexes missing of the largest count seen).
-pub fn merge(prefix: &Path) -> Result<(usize, ShardReport, Vec<u64>), Error> {
+pub fn merge(prefix: &Location) -> Result<(usize, ShardReport, Vec<u64>), Error> {
     let dir = prefix.join("_reports");
-    let file = dir.display().to_string();
-    let entries = std::fs::read_dir(&dir).map_err(|source| Error::Open {
-        file: file.clone(),
-        source,
-    })?;
+    let file = dir.to_string();
+    let entries = dir.list_names(&|name| name.starts_with("shard-") && name.ends_with(".json"))?;
     let mut merged = ShardReport::default();
     let mut seen: BTreeMap<u64, u64> = BTreeMap::new();
     let mut found = 0;
-    for entry in entries.flatten() {
-        let path = entry.path();
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        if !(name.starts_with("shard-") && name.ends_with(".json")) {
-            continue;
-        }
-        let text = std::fs::read_to_string(&path).map_err(|source| Error::Open {
-            file: path.display().to_string(),
-            source,
-        })?;
+    for path in entries {
+        let text = path.read_to_string()?;
         let r: ShardReport = serde_json::from_str(&text).map_err(|e| Error::Invalid {
-            file: path.display().to_string(),
+            file: path.to_string(),
             what: format!("expected a shard report, found {e}"),
         })?;
         found += 1;

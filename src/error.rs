@@ -100,6 +100,15 @@ pub enum Error {
     /// The model does not fit the contract, or inference failed.
     #[error(transparent)]
     Model(#[from] ModelError),
+    /// The store behind an object URL did not answer, refused the connection or kept
+    /// throttling past its retries: worth a retry later (exit 75).
+    #[error("{file}: the store is unavailable (retry later): {message}")]
+    Unavailable {
+        /// The object.
+        file: String,
+        /// What the store said.
+        message: String,
+    },
     /// The output cannot be written.
     #[error("{file}: cannot write: {message}")]
     Write {
@@ -115,6 +124,11 @@ impl Error {
     pub fn kind(&self) -> ErrorKind {
         match self {
             Self::Config(_) | Self::Usage(_) | Self::Model(_) => ErrorKind::Usage,
+            Self::Read {
+                source: ReadError::Io { source, .. },
+                ..
+            } if crate::storage::is_store_failure(source) => ErrorKind::Transient,
+            Self::Unavailable { .. } => ErrorKind::Transient,
             Self::Open { .. }
             | Self::Read { .. }
             | Self::Decode { .. }

@@ -1,14 +1,18 @@
-//! The edges: paths and `-` to byte streams. Output goes to a temporary file beside the
-//! target, renamed over it only when the run succeeded, so a failed run leaves nothing.
+//! The edges: paths, object URLs and `-` to byte streams. Output goes to a temporary
+//! file beside the target, renamed over it only when the run succeeded, or to a
+//! multipart upload completed only then, so a failed run leaves nothing.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+use mcap::write::NoSeek;
 
 use crate::error::Error;
 use crate::mcap_io::summary::{Summary, read_summary};
 use crate::pipeline::{self, LabelOptions, Progress, Report};
+use crate::storage::Location;
 
 /// A file being written under a temporary name; removed unless committed.
 #[derive(Debug)]
@@ -80,7 +84,7 @@ pub fn write_atomic(target: &Path, bytes: &[u8]) -> Result<(), Error> {
     atomic.commit(file)
 }
 
-/// An input opened for reading: the stream and, for a file, its summary.
+/// An input opened for reading: the stream and, for a file or an object, its summary.
 pub struct Input {
     /// The byte stream, positioned at the start of the log.
     pub reader: Box<dyn std::io::Read + Send>,
@@ -90,20 +94,34 @@ pub struct Input {
     pub name: String,
 }
 
-/// Opens `path`, or standard input for `-`.
-pub fn open_input(path: &str) -> Result<Input, Error> {
-    if path == "-" {
+/// Opens `spec`: a path, `file://` or object URL, or standard input for `-`.
+pub fn open_input(spec: &str) -> Result<Input, Error> {
+    if spec == "-" {
         return Ok(Input {
             reader: Box::new(std::io::stdin()),
             summary: None,
             name: "<stdin>".to_string(),
         });
     }
+    // One variant without the `cloud` feature.
+    #[allow(clippy::infallible_destructuring_match)]
+    let path = match Location::parse(spec)? {
+        Location::Local(path) => path,
+        #[cfg(feature = "cloud")]
+        Location::Object(url) => {
+            let (reader, summary) = url.open()?;
+            return Ok(Input {
+                reader,
+                summary,
+                name: spec.to_string(),
+            });
+        }
+    };
     let open_err = |source| Error::Open {
-        file: path.to_string(),
+        file: spec.to_string(),
         source,
     };
-    let mut file = File::open(path).map_err(open_err)?;
+    let mut file = File::open(&path).map_err(open_err)?;
     if file.metadata().map_err(open_err)?.is_dir() {
         return Err(open_err(std::io::Error::other("is a directory")));
     }
@@ -111,22 +129,223 @@ pub fn open_input(path: &str) -> Result<Input, Error> {
     Ok(Input {
         reader: Box::new(file),
         summary,
-        name: path.to_string(),
+        name: spec.to_string(),
     })
 }
 
 fn same_file(a: &str, b: &str) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+    if crate::storage::is_url(a) || crate::storage::is_url(b) {
+        return a == b;
+    }
+    let local = |s: &str| s.strip_prefix("file://").unwrap_or(s).to_string();
+    match (
+        std::fs::canonicalize(local(a)),
+        std::fs::canonicalize(local(b)),
+    ) {
         (Ok(a), Ok(b)) => a == b,
         _ => false,
     }
 }
 
-/// Labels `input` (a path or `-`) into `output` (a path or `-`).
+/// Where a log is being written: standard output, a temporary file renamed over the
+/// target on success, or a multipart upload completed on success. Dropped without
+/// [`Output::commit`], it leaves nothing.
+pub struct Output {
+    target: Target,
+    name: String,
+}
+
+enum Target {
+    Stdout,
+    File(AtomicFile),
+    #[cfg(feature = "cloud")]
+    Object(crate::storage::object::AbortHandle),
+}
+
+/// The byte sink of an [`Output`], handed to the writer and back to
+/// [`Output::commit`].
+pub enum Sink {
+    /// A local temporary file.
+    File(BufWriter<File>),
+    /// Standard output (no seeking).
+    Stdout(NoSeek<BufWriter<std::io::Stdout>>),
+    /// An object's multipart upload (no seeking).
+    #[cfg(feature = "cloud")]
+    Object(NoSeek<BufWriter<crate::storage::object::Upload>>),
+}
+
+impl Write for Sink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match self {
+            Self::File(w) => w.write(buf),
+            Self::Stdout(w) => w.write(buf),
+            #[cfg(feature = "cloud")]
+            Self::Object(w) => w.write(buf),
+        }
+    }
+
+    fn write_all(&mut self, buf: &[u8]) -> std::io::Result<()> {
+        match self {
+            Self::File(w) => w.write_all(buf),
+            Self::Stdout(w) => w.write_all(buf),
+            #[cfg(feature = "cloud")]
+            Self::Object(w) => w.write_all(buf),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self {
+            Self::File(w) => w.flush(),
+            Self::Stdout(w) => w.flush(),
+            #[cfg(feature = "cloud")]
+            Self::Object(w) => w.flush(),
+        }
+    }
+}
+
+impl Seek for Sink {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        match self {
+            Self::File(w) => w.seek(to),
+            Self::Stdout(w) => w.seek(to),
+            #[cfg(feature = "cloud")]
+            Self::Object(w) => w.seek(to),
+        }
+    }
+}
+
+/// What a batch's signal handler must undo for the item in flight.
+#[derive(Clone)]
+pub enum Pending {
+    /// Remove this temporary file.
+    Temp(PathBuf),
+    /// Abort this upload.
+    #[cfg(feature = "cloud")]
+    Upload(crate::storage::object::AbortHandle),
+}
+
+impl Pending {
+    /// Removes the temporary file, or aborts the upload (waiting for the store).
+    pub fn cancel(&self) {
+        match self {
+            Self::Temp(p) => {
+                let _ = std::fs::remove_file(p);
+            }
+            #[cfg(feature = "cloud")]
+            Self::Upload(h) => h.abort(),
+        }
+    }
+}
+
+impl Output {
+    /// Starts writing `spec`: a path, `file://` or object URL, or `-`.
+    pub fn create(spec: &str) -> Result<(Self, Sink), Error> {
+        if spec == "-" {
+            let sink = Sink::Stdout(NoSeek::new(BufWriter::new(std::io::stdout())));
+            return Ok((
+                Self {
+                    target: Target::Stdout,
+                    name: "<stdout>".into(),
+                },
+                sink,
+            ));
+        }
+        match Location::parse(spec)? {
+            Location::Local(path) => {
+                let (guard, file) = AtomicFile::create(&path)?;
+                Ok((
+                    Self {
+                        target: Target::File(guard),
+                        name: spec.to_string(),
+                    },
+                    Sink::File(BufWriter::new(file)),
+                ))
+            }
+            #[cfg(feature = "cloud")]
+            Location::Object(url) => {
+                let upload = url.create()?;
+                let handle = upload.abort_handle();
+                Ok((
+                    Self {
+                        target: Target::Object(handle),
+                        name: spec.to_string(),
+                    },
+                    Sink::Object(NoSeek::new(BufWriter::with_capacity(1 << 20, upload))),
+                ))
+            }
+        }
+    }
+
+    /// Whether the sink seeks (else the mcap writer must be told not to).
+    pub fn seekable(&self) -> bool {
+        matches!(self.target, Target::File(_))
+    }
+
+    /// The name used in messages.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// What a signal handler must undo while this output is unfinished.
+    pub fn pending(&self) -> Option<Pending> {
+        match &self.target {
+            Target::Stdout => None,
+            Target::File(guard) => Some(Pending::Temp(guard.temp.clone())),
+            #[cfg(feature = "cloud")]
+            Target::Object(h) => Some(Pending::Upload(h.clone())),
+        }
+    }
+
+    /// The store's own failure behind a failed write, when there was one: a write error
+    /// becomes [`Error::Unavailable`] (exit 75) instead of exit 1.
+    pub fn explain(&self, e: Error) -> Error {
+        #[cfg(feature = "cloud")]
+        if let (Target::Object(h), Error::Write { .. }) = (&self.target, &e)
+            && let Some(message) = h.store_failure()
+        {
+            return Error::Unavailable {
+                file: self.name.clone(),
+                message,
+            };
+        }
+        e
+    }
+
+    /// Flushes the sink and makes the output appear whole: rename, upload completed.
+    pub fn commit(self, sink: Sink) -> Result<(), Error> {
+        let fail = |message: String| Error::Write {
+            file: self.name.clone(),
+            message,
+        };
+        match (self.target, sink) {
+            (Target::File(guard), Sink::File(w)) => {
+                let file = w.into_inner().map_err(|e| fail(e.error().to_string()))?;
+                guard.commit(file)
+            }
+            (Target::Stdout, Sink::Stdout(w)) => {
+                w.into_inner().flush().map_err(|e| fail(e.to_string()))
+            }
+            #[cfg(feature = "cloud")]
+            (Target::Object(_), Sink::Object(w)) => {
+                let upload = w.into_inner().into_inner().map_err(|e| {
+                    let why = e.error().to_string();
+                    Error::Unavailable {
+                        file: self.name.clone(),
+                        message: why,
+                    }
+                })?;
+                upload.finish()
+            }
+            _ => Err(fail("internal error: an output and another's sink".into())),
+        }
+    }
+}
+
+/// Labels `input` (opened by [`open_input`]) into `output` (a path, object URL or `-`).
 pub fn label_paths(
     input: Input,
     output: &str,
-    mut options: LabelOptions,
+    options: LabelOptions,
     progress: Arc<dyn Progress>,
 ) -> Result<Report, Error> {
     if output != "-" && same_file(&input.name, output) {
@@ -134,10 +353,26 @@ pub fn label_paths(
             "{output}: the output would overwrite the input"
         )));
     }
-    options.input_name = Path::new(&input.name)
-        .file_name()
-        .map_or(input.name.clone(), |n| n.to_string_lossy().into_owned());
+    let (out, sink) = Output::create(output)?;
+    label_to(input, out, sink, options, progress)
+}
+
+/// Labels `input` into an output already created (so that a caller can hold its
+/// [`Output::pending`] while the run goes on).
+pub fn label_to(
+    input: Input,
+    out: Output,
+    sink: Sink,
+    mut options: LabelOptions,
+    progress: Arc<dyn Progress>,
+) -> Result<Report, Error> {
+    options.input_name = Location::parse(&input.name)
+        .map(|l| l.file_name())
+        .unwrap_or_else(|_| input.name.clone());
     options.summary = input.summary;
+    if !out.seekable() {
+        options.write_options = options.write_options.disable_seeking(true);
+    }
     let name = input.name.clone();
     let relabel = |e: Error| match e {
         Error::Read { source, .. } => Error::Read {
@@ -165,25 +400,11 @@ pub fn label_paths(
         },
         other => other,
     };
-    if output == "-" {
-        let sink = mcap::write::NoSeek::new(BufWriter::new(std::io::stdout()));
-        options.write_options = options.write_options.disable_seeking(true);
-        let (report, sink) =
-            pipeline::label(input.reader, sink, options, progress).map_err(relabel)?;
-        let mut inner = sink.into_inner();
-        inner.flush().map_err(|e| Error::Write {
-            file: "<stdout>".to_string(),
-            message: e.to_string(),
-        })?;
-        return Ok(report);
+    match pipeline::label(input.reader, sink, options, progress) {
+        Ok((report, sink)) => {
+            out.commit(sink)?;
+            Ok(report)
+        }
+        Err(e) => Err(out.explain(relabel(e))),
     }
-    let (guard, file) = AtomicFile::create(Path::new(output))?;
-    let (report, sink) =
-        pipeline::label(input.reader, BufWriter::new(file), options, progress).map_err(relabel)?;
-    let file = sink.into_inner().map_err(|e| Error::Write {
-        file: output.to_string(),
-        message: e.error().to_string(),
-    })?;
-    guard.commit(file)?;
-    Ok(report)
 }

@@ -52,6 +52,7 @@ pub mod ros2_types;
 pub mod segment;
 pub mod serve;
 pub mod sim;
+pub mod storage;
 pub mod synth;
 pub mod watch;
 

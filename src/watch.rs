@@ -92,15 +92,18 @@ fn list(dir: &Path, out: &mut Vec<(PathBuf, u64, SystemTime)>) {
 /// The `harl` metadata record of a finished log, read through its summary (bounded:
 /// the footer, the summary section, one record), or None.
 pub fn harl_metadata(path: &Path) -> Option<BTreeMap<String, String>> {
-    let mut f = std::fs::File::open(path).ok()?;
-    let summary = crate::mcap_io::summary::read_summary(&mut f).ok()??;
-    let (_, offset, length) = summary.metadata_indexes.iter().find(|m| m.0 == "harl")?;
-    crate::mcap_io::summary::read_metadata(&mut f, *offset, *length).ok()?
+    crate::storage::Location::Local(path.to_path_buf()).harl_metadata()
 }
 
 /// Whether `output` is a finished labelling of the file named `input` with `config`.
 pub fn already_done(output: &Path, input: &str, config: &Config) -> bool {
-    harl_metadata(output).is_some_and(|m| {
+    done_by(harl_metadata(output), input, config)
+}
+
+/// Whether a log's `harl` metadata says it is a finished labelling of the file named
+/// `input` with `config` by this version.
+pub fn done_by(metadata: Option<BTreeMap<String, String>>, input: &str, config: &Config) -> bool {
+    metadata.is_some_and(|m| {
         m.get("input").map(String::as_str) == Some(input)
             && m.get("version").map(String::as_str) == Some(env!("CARGO_PKG_VERSION"))
             && m.get("config_sha256") == Some(&config.sha256())

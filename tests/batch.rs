@@ -256,8 +256,8 @@ fn manifest_errors_exit_2_before_any_work() {
             "would both be written to log.labelled.mcap",
         ),
         (
-            "s3://bucket/log.mcap\n".to_string(),
-            "object storage is not supported yet",
+            "ftp://host/log.mcap\n".to_string(),
+            "expected a path, file://, s3://, gs:// or az://",
         ),
     ] {
         let m = dir.join("m.txt");

@@ -10,7 +10,8 @@
 #      an independent reading of the maps (scipy); `harl report`'s page rendered in
 #      headless Chromium (a screenshot left in target/test-artifacts/); the Kubernetes
 #      manifests against the Kubernetes schemas, offline; the Ray driver on a local Ray
-#      cluster with one worker killed mid-run;
+#      cluster with one worker killed mid-run, over an S3 bucket; object storage against
+#      moto_server (multipart, abort, missing, refused, throttled, batch, SIGTERM);
 #   3. the tiny UNet through harl (tract) against onnxruntime on the same frames;
 #   4. cargo test: the model tests with the onnxruntime engine (the wheel's library);
 #      unit tests and the integration tests on the fixture logs; the trainer's crate.
@@ -28,7 +29,7 @@ if ! command -v chromium > /dev/null; then
   (apt-get update -qq && apt-get install -y -qq chromium) > /dev/null
 fi
 
-cargo build --locked --bin harl
+cargo build --locked --features cloud --bin harl
 harl=target/debug/harl
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
@@ -47,6 +48,7 @@ python3 tests/python/check_quality.py "$harl"
 python3 tests/python/check_annotations.py "$harl"
 python3 tests/python/check_report.py "$harl" target/test-artifacts/report.png
 python3 tests/python/check_deploy.py
+python3 tests/python/check_s3.py "$harl"
 python3 tests/python/check_ray.py "$harl"
 
 for log in crossing variants; do
@@ -57,9 +59,9 @@ done
 
 ort_lib=$(python3 -c 'import glob, os, onnxruntime; print((glob.glob(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so.*")) or [""])[0])')
 if [ -n "$ort_lib" ]; then
-  ORT_DYLIB_PATH="$ort_lib" cargo test --locked --test tests model
+  ORT_DYLIB_PATH="$ort_lib" cargo test --locked --features cloud --test tests model
 else
   echo "onnxruntime's shared library was not found: the onnxruntime engine is not tested"
 fi
-cargo test --locked
-cargo test --locked -p harl-train
+cargo test --locked --features cloud
+cargo test --locked -p harl-train --features harl/cloud

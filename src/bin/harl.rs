@@ -2,7 +2,7 @@
 //! the library, maps errors to exit statuses (0 ok, 1 output failure, 2 usage or
 //! configuration, 3 bad input, 75 transient).
 
-use std::io::IsTerminal;
+use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -101,12 +101,14 @@ enum Command {
 struct BatchArgs {
     #[command(subcommand)]
     command: Option<BatchCommand>,
-    /// One input a line: a path, a file:// URL, or a directory (every *.mcap under it).
+    /// A file or object with one input a line: a path, a file:// or object URL
+    /// (s3://, gs://, az://), or a directory or prefix ending in / (every *.mcap under it).
     #[arg(long, required = true)]
-    manifest: Option<PathBuf>,
-    /// The output prefix: PREFIX/NAME.labelled.mcap, PREFIX/_reports/shard-I-of-N.json.
+    manifest: Option<String>,
+    /// The output prefix, a directory or an object prefix: PREFIX/NAME.labelled.mcap,
+    /// PREFIX/_reports/shard-I-of-N.json.
     #[arg(long, required = true)]
-    out: Option<PathBuf>,
+    out: Option<String>,
     /// This shard (default: JOB_COMPLETION_INDEX, else AWS_BATCH_JOB_ARRAY_INDEX, else 0).
     #[arg(long)]
     shard_index: Option<u64>,
@@ -124,8 +126,8 @@ struct BatchArgs {
 enum BatchCommand {
     /// Merge the shard reports under PREFIX/_reports into one table.
     Report {
-        /// The batch run's output prefix.
-        prefix: PathBuf,
+        /// The batch run's output prefix (a directory or an object prefix).
+        prefix: String,
         /// Also write the merged report as JSON to this file.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -716,10 +718,10 @@ fn run(cli: Cli) -> Result<(), Failure> {
 
 fn batch(args: BatchArgs) -> Result<(), Failure> {
     if let Some(BatchCommand::Report { prefix, json }) = args.command {
+        let prefix = harl::storage::Location::parse(&prefix)?;
         let (found, merged, missing) = harl::batch::merge(&prefix)?;
         println!(
-            "{}: {found} shard reports of {}{}",
-            prefix.display(),
+            "{prefix}: {found} shard reports of {}{}",
             merged.shard_count,
             if missing.is_empty() {
                 String::new()
@@ -753,11 +755,13 @@ fn batch(args: BatchArgs) -> Result<(), Failure> {
     let shard = harl::batch::Shard::resolve(args.shard_index, args.shard_count, &|k| {
         std::env::var(k).ok()
     })?;
+    let manifest = harl::storage::Location::parse(&args.manifest.unwrap_or_default())?;
+    let out = harl::storage::Location::parse(&args.out.unwrap_or_default())?;
     let (config, source, _) = args.setup.load(threads)?;
     stop_on_signal();
     let report = harl::batch::run(&harl::batch::BatchOptions {
-        manifest: args.manifest.unwrap_or_default(),
-        out: args.out.unwrap_or_default(),
+        manifest,
+        out,
         shard,
         config,
         source,
@@ -787,8 +791,9 @@ fn batch(args: BatchArgs) -> Result<(), Failure> {
     }
 }
 
-/// On SIGTERM or SIGINT: remove the item in flight's temporary file and exit 75, so the
-/// engine retries the index and the rerun redoes only what is not done.
+/// On SIGTERM or SIGINT: remove the item in flight's temporary file (or abort its
+/// upload) and exit 75, so the engine retries the index and the rerun redoes only what
+/// is not done.
 fn stop_on_signal() {
     let _ = std::thread::Builder::new()
         .name("harl-signal".into())
@@ -807,10 +812,14 @@ fn stop_on_signal() {
                     _ = tokio::signal::ctrl_c() => {}
                 }
             });
-            if let Some(temp) = harl::batch::IN_FLIGHT.lock().ok().and_then(|f| f.clone()) {
-                let _ = std::fs::remove_file(temp);
+            if let Some(pending) = harl::batch::IN_FLIGHT.lock().ok().and_then(|f| f.clone()) {
+                pending.cancel();
             }
-            eprintln!("harl: error: batch: stopped by a signal; the item in flight left nothing, rerun the shard");
+            // Not eprintln!: stderr may be a pipe whose reader is gone (a killed worker).
+            let _ = writeln!(
+                std::io::stderr(),
+                "harl: error: batch: stopped by a signal; the item in flight left nothing, rerun the shard"
+            );
             std::process::exit(ErrorKind::Transient.exit_code());
         });
 }

@@ -1,6 +1,7 @@
 //! Every record of a log file as a stream, each message with its channel (topic,
 //! message encoding, schema): what the commands that read harl's output (`quality`,
-//! `compare`, `report`) walk through.
+//! `compare`, `report`) walk through. A log is a path or, with the `cloud` feature, an
+//! object URL (streamed).
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -24,10 +25,7 @@ pub struct Chan {
 /// Every record of a log, with the channel of each message.
 pub fn each(path: &Path, f: &mut dyn FnMut(Record<'_>) -> Result<(), Error>) -> Result<(), Error> {
     let file = path.display().to_string();
-    let input = std::fs::File::open(path).map_err(|source| Error::Open {
-        file: file.clone(),
-        source,
-    })?;
+    let input = crate::files::open_input(&file)?.reader;
     let mut reader = RecordReader::new(std::io::BufReader::with_capacity(1 << 20, input));
     let mut schemas: HashMap<u16, Schema> = HashMap::new();
     let mut channels: HashMap<u16, Chan> = HashMap::new();

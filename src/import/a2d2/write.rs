@@ -2,7 +2,6 @@
 //! `a2d2` metadata record that says where everything came from.
 
 use std::collections::BTreeMap;
-use std::io::BufWriter;
 use std::path::Path;
 use std::sync::mpsc::{Receiver, sync_channel};
 
@@ -10,7 +9,7 @@ use super::bus::{BusEvent, BusValue, bus_message};
 use super::frames::{Prepared, reader};
 use super::{ClockChoice, IN_FLIGHT, ImportReport, Plan, Sequence};
 use crate::error::Error;
-use crate::files::AtomicFile;
+use crate::files::Output;
 use crate::import::{ImportError, LogOut};
 use crate::pipeline::Progress;
 
@@ -26,29 +25,24 @@ impl Plan {
     }
 
     /// Writes the log: frames one at a time, merged with the bus samples in time order,
-    /// to the output file (through a temporary file) or, for `-`, to standard output.
+    /// to the output file (through a temporary file), an object (a multipart upload
+    /// completed at the end) or, for `-`, to standard output.
     pub fn write(self, progress: &dyn Progress) -> Result<ImportReport, ImportError> {
-        if self.output.as_os_str() == "-" {
-            let sink = mcap::write::NoSeek::new(BufWriter::new(std::io::stdout()));
-            let options = self.write_options.clone().disable_seeking(true);
-            let (report, sink) = self.write_into(sink, options, "<stdout>", progress)?;
-            let mut out = sink.into_inner();
-            std::io::Write::flush(&mut out).map_err(|e| Error::Write {
-                file: "<stdout>".into(),
-                message: e.to_string(),
-            })?;
-            return Ok(report);
+        let spec = self.output.display().to_string();
+        let (out, sink) = Output::create(&spec)?;
+        let mut options = self.write_options.clone();
+        if !out.seekable() {
+            options = options.disable_seeking(true);
         }
-        let out_name = self.output.display().to_string();
-        let (guard, file) = AtomicFile::create(&self.output)?;
-        let options = self.write_options.clone();
-        let (report, sink) = self.write_into(BufWriter::new(file), options, &out_name, progress)?;
-        let file = sink.into_inner().map_err(|e| Error::Write {
-            file: out_name.clone(),
-            message: e.error().to_string(),
-        })?;
-        guard.commit(file)?;
-        Ok(report)
+        let name = out.name().to_string();
+        match self.write_into(sink, options, &name, progress) {
+            Ok((report, sink)) => {
+                out.commit(sink)?;
+                Ok(report)
+            }
+            Err(ImportError::Harl(e)) => Err(ImportError::Harl(out.explain(e))),
+            Err(e) => Err(e),
+        }
     }
 
     fn write_into<W: std::io::Write + std::io::Seek>(
