@@ -185,20 +185,63 @@ fn line(value: serde_json::Value) {
     println!("{value}");
 }
 
-/// The item in flight's temporary file or upload, removed or aborted if the shard is
+/// The temporary files or uploads of the items in flight (the one being labelled and
+/// the one being committed), by item number: removed or aborted if the shard is
 /// stopped.
-pub static IN_FLIGHT: std::sync::Mutex<Option<crate::files::Pending>> = std::sync::Mutex::new(None);
+static IN_FLIGHT: std::sync::Mutex<BTreeMap<usize, crate::files::Pending>> =
+    std::sync::Mutex::new(BTreeMap::new());
+
+fn hold(item: usize, pending: Option<crate::files::Pending>) {
+    if let (Ok(mut f), Some(p)) = (IN_FLIGHT.lock(), pending) {
+        f.insert(item, p);
+    }
+}
+
+fn release(item: usize) {
+    if let Ok(mut f) = IN_FLIGHT.lock() {
+        f.remove(&item);
+    }
+}
+
+/// Removes the temporary files and aborts the uploads of the items in flight (a
+/// signal handler's work): they leave nothing.
+pub fn cancel_in_flight() {
+    let pending: Vec<_> = IN_FLIGHT
+        .lock()
+        .map(|f| f.values().cloned().collect())
+        .unwrap_or_default();
+    for p in pending {
+        p.cancel();
+    }
+}
+
+/// An item labelled to the end, waiting to be committed.
+struct Labelled {
+    item: usize,
+    shown: String,
+    output: Location,
+    out: crate::files::Output,
+    sink: crate::files::Sink,
+    frames: u64,
+    unsafe_frames: u64,
+    started: Instant,
+}
 
 /// Runs one shard. Errors that end the shard early come back as errors (exit 2 or 75);
 /// bad items are in the report, and the caller exits 3 when there are any.
+///
+/// Three threads share the work: one reads ahead (the next item's skip check and
+/// opening: for an object HEAD, the ranged summary reads, the body's first bytes), this
+/// one labels, and one commits the item labelled last (a rename, or an object's PUT or
+/// last parts and completion) while the next is labelled, so a store's round trips do
+/// not add up item after item. At most one item waits at each hand-over.
 pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
     let started = Instant::now();
     let all = items(&o.manifest)?;
-    let mine: Vec<&Location> = all
+    let mine: Vec<(usize, &Location)> = all
         .iter()
         .enumerate()
         .filter(|(i, _)| *i as u64 % o.shard.count == o.shard.index)
-        .map(|(_, p)| p)
         .collect();
     if let Some(dir) = o.out.as_local() {
         std::fs::create_dir_all(dir.join("_reports")).map_err(|e| Error::Write {
@@ -206,31 +249,33 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
             message: e.to_string(),
         })?;
     }
-    let mut report = ShardReport {
+    let report = std::sync::Mutex::new(ShardReport {
         shard_index: o.shard.index,
         shard_count: o.shard.count,
         ..ShardReport::default()
-    };
-    // The next item's skip check and opening (for an object: HEAD, the ranged summary
-    // reads, the body's first bytes) run ahead on a thread of their own while this item
-    // is labelled, so a store's round trips do not add up item after item.
+    });
     struct Next {
+        item: usize,
         shown: String,
         name: String,
         output: Location,
         opened: Option<Result<crate::files::Input, Error>>,
     }
     let (tx, rx) = std::sync::mpsc::sync_channel::<Next>(1);
+    // Rendezvous: the labeller hands over an item only when the committer is free.
+    let (commit_tx, commit_rx) = std::sync::mpsc::sync_channel::<Labelled>(0);
     let (prefix, config) = (&o.out, &o.config);
+    let report_ref = &report;
     std::thread::scope(|scope| -> Result<(), Error> {
         scope.spawn(move || {
-            for input in mine {
+            for (item, input) in mine {
                 let name = input.file_name();
                 let output = prefix.join(&labelled_name(input));
                 let shown = input.to_string();
                 let opened = (!crate::watch::done_by(output.harl_metadata(), &name, config))
                     .then(|| crate::files::open_input(&shown));
                 let next = Next {
+                    item,
                     shown,
                     name,
                     output,
@@ -241,69 +286,107 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
                 }
             }
         });
-        for next in rx {
-            let Next {
-                shown,
-                name,
-                output,
-                opened,
-            } = next;
-            let Some(opened) = opened else {
-                line(
-                    serde_json::json!({"input": shown, "output": output.to_string(), "status": "skipped"}),
-                );
-                report.skipped.push(shown);
-                continue;
-            };
-            let item = Instant::now();
-            let result = opened.and_then(|stream| {
-                let options = LabelOptions {
-                    config: o.config.clone(),
-                    sidecar: false,
-                    recover: false,
-                    input_name: name.clone(),
-                    summary: None,
-                    source: o.source.clone(),
-                    write_semantic: false,
-                    annotate: false,
-                    metadata: BTreeMap::new(),
-                    write_options: crate::mcap_io::write_options(&o.config.output, o.threads),
-                    allow_empty: false,
-                };
-                let (out, sink) = crate::files::Output::create(&output.to_string())?;
-                if let Ok(mut f) = IN_FLIGHT.lock() {
-                    *f = out.pending();
-                }
-                crate::files::label_to(stream, out, sink, options, Arc::new(Quiet))
-            });
-            if let Ok(mut f) = IN_FLIGHT.lock() {
-                *f = None;
+        let committer = scope.spawn(move || -> Result<(), Error> {
+            for l in commit_rx {
+                let committed = l.out.commit(l.sink);
+                release(l.item);
+                committed?;
+                line(serde_json::json!({
+                    "input": l.shown, "output": l.output.to_string(), "status": "done",
+                    "frames": l.frames, "unsafe_frames": l.unsafe_frames,
+                    "seconds": l.started.elapsed().as_secs_f64(),
+                }));
+                let mut r = report_ref.lock().expect("the report's lock");
+                r.frames += l.frames;
+                r.unsafe_frames += l.unsafe_frames;
+                r.done.push(l.shown);
             }
-            match result {
-                Ok(r) => {
-                    line(serde_json::json!({
-                        "input": shown, "output": output.to_string(), "status": "done",
-                        "frames": r.frames, "unsafe_frames": r.unsafe_frames, "seconds": item.elapsed().as_secs_f64(),
-                    }));
-                    report.frames += r.frames;
-                    report.unsafe_frames += r.unsafe_frames;
-                    report.done.push(shown);
-                }
-                Err(e) if e.kind() == ErrorKind::BadInput => {
+            Ok(())
+        });
+        let labelled = (|| -> Result<(), Error> {
+            for next in rx {
+                let Next {
+                    item,
+                    shown,
+                    name,
+                    output,
+                    opened,
+                } = next;
+                let Some(opened) = opened else {
                     line(
-                        serde_json::json!({"input": shown, "status": "failed", "exit": 3, "reason": e.to_string()}),
+                        serde_json::json!({"input": shown, "output": output.to_string(), "status": "skipped"}),
                     );
-                    report.failed.push(Failed {
-                        input: shown,
-                        reason: e.to_string(),
-                        exit: 3,
-                    });
+                    report_ref
+                        .lock()
+                        .expect("the report's lock")
+                        .skipped
+                        .push(shown);
+                    continue;
+                };
+                let started = Instant::now();
+                let result = opened.and_then(|stream| {
+                    let options = LabelOptions {
+                        config: o.config.clone(),
+                        sidecar: false,
+                        recover: false,
+                        input_name: name.clone(),
+                        summary: None,
+                        source: o.source.clone(),
+                        write_semantic: false,
+                        annotate: false,
+                        metadata: BTreeMap::new(),
+                        write_options: crate::mcap_io::write_options(&o.config.output, o.threads),
+                        allow_empty: false,
+                    };
+                    let (out, sink) = crate::files::Output::create(&output.to_string())?;
+                    hold(item, out.pending());
+                    crate::files::label_uncommitted(stream, out, sink, options, Arc::new(Quiet))
+                });
+                match result {
+                    Ok((r, out, sink)) => {
+                        let labelled = Labelled {
+                            item,
+                            shown,
+                            output,
+                            out,
+                            sink,
+                            frames: r.frames,
+                            unsafe_frames: r.unsafe_frames,
+                            started,
+                        };
+                        if commit_tx.send(labelled).is_err() {
+                            // The committer stopped on an error; it is returned below.
+                            release(item);
+                            return Ok(());
+                        }
+                    }
+                    Err(e) => {
+                        release(item);
+                        if e.kind() != ErrorKind::BadInput {
+                            return Err(e);
+                        }
+                        line(
+                            serde_json::json!({"input": shown, "status": "failed", "exit": 3, "reason": e.to_string()}),
+                        );
+                        report_ref
+                            .lock()
+                            .expect("the report's lock")
+                            .failed
+                            .push(Failed {
+                                input: shown,
+                                reason: e.to_string(),
+                                exit: 3,
+                            });
+                    }
                 }
-                Err(e) => return Err(e),
             }
-        }
-        Ok(())
+            Ok(())
+        })();
+        drop(commit_tx);
+        let committed = committer.join().expect("the committer thread");
+        labelled.and(committed)
     })?;
+    let mut report = report.into_inner().expect("the report's lock");
     report.wall_s = started.elapsed().as_secs_f64();
     let path = o.out.join(&format!(
         "_reports/shard-{}-of-{}.json",

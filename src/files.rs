@@ -134,16 +134,15 @@ pub fn open_input(spec: &str) -> Result<Input, Error> {
 }
 
 fn same_file(a: &str, b: &str) -> bool {
-    if crate::storage::is_url(a) || crate::storage::is_url(b) {
-        return a == b;
-    }
-    let local = |s: &str| s.strip_prefix("file://").unwrap_or(s).to_string();
-    match (
-        std::fs::canonicalize(local(a)),
-        std::fs::canonicalize(local(b)),
-    ) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
+    let (Ok(a), Ok(b)) = (Location::parse(a), Location::parse(b)) else {
+        return false;
+    };
+    match (a.as_local(), b.as_local()) {
+        (Some(x), Some(y)) => match (std::fs::canonicalize(x), std::fs::canonicalize(y)) {
+            (Ok(x), Ok(y)) => x == y,
+            _ => false,
+        },
+        _ => a == b,
     }
 }
 
@@ -214,7 +213,7 @@ impl Seek for Sink {
     }
 }
 
-/// What a batch's signal handler must undo for the item in flight.
+/// What a batch's signal handler must undo for an item in flight.
 #[derive(Clone)]
 pub enum Pending {
     /// Remove this temporary file.
@@ -297,16 +296,13 @@ impl Output {
     }
 
     /// The store's own failure behind a failed write, when there was one: a write error
-    /// becomes [`Error::Unavailable`] (exit 75) instead of exit 1.
+    /// becomes exit 75 (unavailable) or 2 (refused) instead of exit 1.
     pub fn explain(&self, e: Error) -> Error {
         #[cfg(feature = "cloud")]
         if let (Target::Object(h), Error::Write { .. }) = (&self.target, &e)
-            && let Some(message) = h.store_failure()
+            && let Some(cause) = h.store_failure(&self.name)
         {
-            return Error::Unavailable {
-                file: self.name.clone(),
-                message,
-            };
+            return cause;
         }
         e
     }
@@ -363,9 +359,23 @@ pub fn label_to(
     input: Input,
     out: Output,
     sink: Sink,
-    mut options: LabelOptions,
+    options: LabelOptions,
     progress: Arc<dyn Progress>,
 ) -> Result<Report, Error> {
+    let (report, out, sink) = label_uncommitted(input, out, sink, options, progress)?;
+    out.commit(sink)?;
+    Ok(report)
+}
+
+/// As [`label_to`], but hands back the output and its sink, written to the end and not
+/// yet committed, so that the caller can commit on another thread while it goes on.
+pub fn label_uncommitted(
+    input: Input,
+    out: Output,
+    sink: Sink,
+    mut options: LabelOptions,
+    progress: Arc<dyn Progress>,
+) -> Result<(Report, Output, Sink), Error> {
     options.input_name = Location::parse(&input.name)
         .map(|l| l.file_name())
         .unwrap_or_else(|_| input.name.clone());
@@ -401,10 +411,7 @@ pub fn label_to(
         other => other,
     };
     match pipeline::label(input.reader, sink, options, progress) {
-        Ok((report, sink)) => {
-            out.commit(sink)?;
-            Ok(report)
-        }
+        Ok((report, sink)) => Ok((report, out, sink)),
         Err(e) => Err(out.explain(relabel(e))),
     }
 }

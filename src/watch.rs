@@ -4,13 +4,16 @@
 //! harl's own outputs). A file is taken once its size and modification time are the same
 //! on two listings in a row (it has stopped growing). Its output is
 //! `DST/<path under SRC without .mcap>.labelled.mcap`, written beside as a temporary file
-//! and renamed at the end. An output that exists and whose `harl` metadata record names
+//! and renamed at the end. SRC and DST may each be a directory or, with the `cloud`
+//! feature, an object prefix (`s3://BUCKET/PREFIX/`, ...): a prefix is listed each
+//! time, an object is taken once two listings agree on its size and time, and the
+//! output is uploaded whole (README "Object storage"). An output that exists and whose `harl` metadata record names
 //! the same input, harl version and configuration hash is the record that the work was
 //! done: a restarted watcher labels nothing twice. Each recording taken, skipped or
 //! failed is one JSON line on stdout; a failed one is tried again only once it changes.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime};
 
@@ -18,13 +21,14 @@ use crate::config::Config;
 use crate::error::Error;
 use crate::pipeline::{LabelOptions, Quiet};
 use crate::segment::Source;
+use crate::storage::Location;
 
 /// What `harl watch` runs with.
 pub struct WatchOptions {
-    /// Where recordings land.
-    pub src: PathBuf,
-    /// Where labelled logs go.
-    pub dst: PathBuf,
+    /// Where recordings land (a directory or an object prefix).
+    pub src: Location,
+    /// Where labelled logs go (a directory or an object prefix).
+    pub dst: Location,
     /// Time between listings.
     pub interval: Duration,
     /// Label what is there (after two listings) and stop.
@@ -37,12 +41,15 @@ pub struct WatchOptions {
     pub threads: usize,
 }
 
-/// The output path of `input` (under `src`) in `dst`.
-pub fn output_for(src: &Path, dst: &Path, input: &Path) -> PathBuf {
-    let rel = input.strip_prefix(src).unwrap_or(input);
-    let mut out = dst.join(rel);
-    out.set_file_name(labelled_name(&out));
-    out
+/// The output of `input` (under `src`) in `dst`: the same path below it, named
+/// `NAME.labelled.mcap`.
+pub fn output_for(src: &Location, dst: &Location, input: &Location) -> Location {
+    let rel = input.relative_to(src).unwrap_or_else(|| input.file_name());
+    let name = labelled_name(Path::new(&rel));
+    match rel.rsplit_once('/') {
+        Some((dir, _)) => dst.join(&format!("{dir}/{name}")),
+        None => dst.join(&name),
+    }
 }
 
 /// `NAME.labelled.mcap` of `.../NAME.mcap`.
@@ -65,41 +72,6 @@ pub fn is_candidate(path: &Path) -> bool {
         && !name.ends_with(".labelled.mcap")
 }
 
-/// Every candidate file under `dir` with its size and modification time.
-fn list(dir: &Path, out: &mut Vec<(PathBuf, u64, SystemTime)>) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    let mut entries: Vec<_> = entries.flatten().collect();
-    entries.sort_by_key(|e| e.path());
-    for e in entries {
-        let path = e.path();
-        let Ok(meta) = e.metadata() else { continue };
-        if meta.is_dir() {
-            if !path
-                .file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with('.'))
-            {
-                list(&path, out);
-            }
-        } else if meta.is_file() && is_candidate(&path) {
-            let mtime = meta.modified().unwrap_or(SystemTime::UNIX_EPOCH);
-            out.push((path, meta.len(), mtime));
-        }
-    }
-}
-
-/// The `harl` metadata record of a finished log, read through its summary (bounded:
-/// the footer, the summary section, one record), or None.
-pub fn harl_metadata(path: &Path) -> Option<BTreeMap<String, String>> {
-    crate::storage::Location::Local(path.to_path_buf()).harl_metadata()
-}
-
-/// Whether `output` is a finished labelling of the file named `input` with `config`.
-pub fn already_done(output: &Path, input: &str, config: &Config) -> bool {
-    done_by(harl_metadata(output), input, config)
-}
-
 /// Whether a log's `harl` metadata says it is a finished labelling of the file named
 /// `input` with `config` by this version.
 pub fn done_by(metadata: Option<BTreeMap<String, String>>, input: &str, config: &Config) -> bool {
@@ -114,7 +86,9 @@ fn line(value: serde_json::Value) {
     println!("{value}");
 }
 
-/// Runs the watcher (until killed, or with `once` after one pass).
+/// Runs the watcher (until killed, or with `once` after one pass). A listing that fails
+/// at the start (or with `once`) ends the watcher (SRC unreadable, the store refused);
+/// one that fails later is a warning, and the next listing tries again.
 pub fn run(options: WatchOptions) -> Result<(), Error> {
     let WatchOptions {
         src,
@@ -125,23 +99,35 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
         source,
         threads,
     } = options;
-    if !src.is_dir() {
-        return Err(Error::Usage(format!("{}: not a directory", src.display())));
+    if let Some(dir) = src.as_local()
+        && !dir.is_dir()
+    {
+        return Err(Error::Usage(format!("{}: not a directory", dir.display())));
     }
-    std::fs::create_dir_all(&dst).map_err(|e| Error::Write {
-        file: dst.display().to_string(),
-        message: e.to_string(),
-    })?;
+    if let Some(dir) = dst.as_local() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::Write {
+            file: dir.display().to_string(),
+            message: e.to_string(),
+        })?;
+    }
     // Size and mtime at the last listing; what was done (or failed) at which state.
-    let mut seen: HashMap<PathBuf, (u64, SystemTime)> = HashMap::new();
-    let mut settled: HashMap<PathBuf, (u64, SystemTime)> = HashMap::new();
+    let mut seen: HashMap<Location, (u64, SystemTime)> = HashMap::new();
+    let mut settled: HashMap<Location, (u64, SystemTime)> = HashMap::new();
     let mut passes = 0u64;
     loop {
-        let mut files = Vec::new();
-        list(&src, &mut files);
+        let files = match src.list_logs_with_state() {
+            Ok(files) => files,
+            Err(e) if passes == 0 || once => return Err(e),
+            Err(e) => {
+                tracing::warn!("{src}: listing failed, trying again in {interval:?}: {e}");
+                std::thread::sleep(interval);
+                continue;
+            }
+        };
         let mut waiting = 0usize;
-        for (path, size, mtime) in files {
-            let state = (size, mtime);
+        for listed in files {
+            let path = listed.location;
+            let state = (listed.size, listed.modified);
             let stable = seen.get(&path) == Some(&state);
             seen.insert(path.clone(), state);
             if settled.get(&path) == Some(&state) {
@@ -153,24 +139,21 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
             }
             settled.insert(path.clone(), state);
             let output = output_for(&src, &dst, &path);
-            let name = path
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            if already_done(&output, &name, &config) {
+            let name = path.file_name();
+            if done_by(output.harl_metadata(), &name, &config) {
                 line(serde_json::json!({
-                    "input": path.display().to_string(),
-                    "output": output.display().to_string(),
+                    "input": path.to_string(),
+                    "output": output.to_string(),
                     "status": "skipped",
                     "reason": "a finished output with the same input, version and configuration exists",
                 }));
                 continue;
             }
-            if let Some(parent) = output.parent() {
+            if let Some(parent) = output.as_local().and_then(Path::parent) {
                 let _ = std::fs::create_dir_all(parent);
             }
             let started = Instant::now();
-            let result = crate::files::open_input(&path.display().to_string()).and_then(|input| {
+            let result = crate::files::open_input(&path.to_string()).and_then(|input| {
                 let options = LabelOptions {
                     config: config.clone(),
                     sidecar: false,
@@ -184,18 +167,13 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
                     write_options: crate::mcap_io::write_options(&config.output, threads),
                     allow_empty: false,
                 };
-                crate::files::label_paths(
-                    input,
-                    &output.display().to_string(),
-                    options,
-                    Arc::new(Quiet),
-                )
+                crate::files::label_paths(input, &output.to_string(), options, Arc::new(Quiet))
             });
             let seconds = started.elapsed().as_secs_f64();
             match result {
                 Ok(report) => line(serde_json::json!({
-                    "input": path.display().to_string(),
-                    "output": output.display().to_string(),
+                    "input": path.to_string(),
+                    "output": output.to_string(),
                     "status": "labelled",
                     "frames": report.frames,
                     "labelled": report.labelled,
@@ -203,7 +181,7 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
                     "seconds": seconds,
                 })),
                 Err(e) => line(serde_json::json!({
-                    "input": path.display().to_string(),
+                    "input": path.to_string(),
                     "status": "failed",
                     "exit": e.kind().exit_code(),
                     "reason": e.to_string(),

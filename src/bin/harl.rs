@@ -196,10 +196,12 @@ struct CompareArgs {
 
 #[derive(clap::Args)]
 struct WatchArgs {
-    /// Directory where recordings land (searched recursively for *.mcap).
-    src: PathBuf,
-    /// Directory for the labelled logs (NAME.labelled.mcap, same subdirectories).
-    dst: PathBuf,
+    /// Directory or object prefix where recordings land (searched recursively for
+    /// *.mcap).
+    src: String,
+    /// Directory or object prefix for the labelled logs (NAME.labelled.mcap, same
+    /// subdirectories).
+    dst: String,
     /// Seconds between listings; a file is taken once it has not changed for one.
     #[arg(long, default_value_t = 5.0)]
     interval: f64,
@@ -578,8 +580,8 @@ fn watch(args: WatchArgs) -> Result<(), Error> {
     };
     let (config, source, _) = args.setup.load(threads)?;
     harl::watch::run(harl::watch::WatchOptions {
-        src: args.src,
-        dst: args.dst,
+        src: harl::storage::Location::parse(&args.src)?,
+        dst: harl::storage::Location::parse(&args.dst)?,
         interval: std::time::Duration::from_secs_f64(args.interval),
         once: args.once,
         config,
@@ -791,7 +793,7 @@ fn batch(args: BatchArgs) -> Result<(), Failure> {
     }
 }
 
-/// On SIGTERM or SIGINT: remove the item in flight's temporary file (or abort its
+/// On SIGTERM or SIGINT: remove the temporary files of the items in flight (or abort their
 /// upload) and exit 75, so the engine retries the index and the rerun redoes only what
 /// is not done.
 fn stop_on_signal() {
@@ -812,13 +814,11 @@ fn stop_on_signal() {
                     _ = tokio::signal::ctrl_c() => {}
                 }
             });
-            if let Some(pending) = harl::batch::IN_FLIGHT.lock().ok().and_then(|f| f.clone()) {
-                pending.cancel();
-            }
+            harl::batch::cancel_in_flight();
             // Not eprintln!: stderr may be a pipe whose reader is gone (a killed worker).
             let _ = writeln!(
                 std::io::stderr(),
-                "harl: error: batch: stopped by a signal; the item in flight left nothing, rerun the shard"
+                "harl: error: batch: stopped by a signal; the items in flight left nothing, rerun the shard"
             );
             std::process::exit(ErrorKind::Transient.exit_code());
         });

@@ -116,11 +116,20 @@ impl ImportError {
         }
     }
 
+    /// A failed read; when a store is behind it, exit 75 (unavailable) or 2 (refused)
+    /// instead of bad input.
     fn read(file: &std::path::Path, source: std::io::Error) -> Self {
-        Self::Read {
-            file: file.display().to_string(),
-            source,
+        let file = file.display().to_string();
+        if crate::storage::is_store_failure(&source) {
+            return Self::Harl(Error::Unavailable {
+                file,
+                message: source.to_string(),
+            });
         }
+        if crate::storage::is_store_refusal(&source) {
+            return Self::Usage(source.to_string());
+        }
+        Self::Read { file, source }
     }
 }
 

@@ -5,17 +5,19 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::time::SystemTime;
 
 use crate::error::Error;
 
 #[cfg(feature = "cloud")]
 pub mod object;
+pub mod tree;
 
 /// The schemes an object URL may have.
 pub const OBJECT_SCHEMES: [&str; 3] = ["s3", "gs", "az"];
 
 /// A place a log (or a report, or a manifest) lives.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub enum Location {
     /// A local file or directory.
     Local(PathBuf),
@@ -138,22 +140,51 @@ impl Location {
     /// Every `*.mcap` log under this directory or prefix that `harl batch` and `harl
     /// watch` take as input (not hidden, not already labelled), sorted.
     pub fn list_logs(&self) -> Result<Vec<Location>, Error> {
+        Ok(self
+            .list_logs_with_state()?
+            .into_iter()
+            .map(|l| l.location)
+            .collect())
+    }
+
+    /// As [`Location::list_logs`], with each log's size and modification time (what
+    /// `harl watch` compares between listings).
+    pub fn list_logs_with_state(&self) -> Result<Vec<Listed>, Error> {
         let mut out = Vec::new();
         match self {
-            Self::Local(p) => list_dir(p, &mut out).map_err(|source| Error::Open {
+            Self::Local(p) => walk_dir(p, &mut out).map_err(|source| Error::Open {
                 file: p.display().to_string(),
                 source,
             })?,
             #[cfg(feature = "cloud")]
             Self::Object(u) => out.extend(
-                u.list()?
+                u.list_with_state()?
                     .into_iter()
-                    .filter(|o| crate::watch::is_candidate(Path::new(o.key())))
-                    .map(Self::Object),
+                    .filter(|(o, ..)| crate::watch::is_candidate(Path::new(o.key())))
+                    .map(|(o, size, modified)| Listed {
+                        location: Self::Object(o),
+                        size,
+                        modified,
+                    }),
             ),
         }
-        out.sort();
+        out.sort_by(|a, b| a.location.cmp(&b.location));
         Ok(out)
+    }
+
+    /// The path of `self` below `base` (`a/b.mcap` of `DIR/a/b.mcap` under `DIR`), when
+    /// it is below it and of the same kind.
+    pub fn relative_to(&self, base: &Location) -> Option<String> {
+        match (self, base) {
+            (Self::Local(p), Self::Local(b)) => p
+                .strip_prefix(b)
+                .ok()
+                .map(|r| r.to_string_lossy().into_owned()),
+            #[cfg(feature = "cloud")]
+            (Self::Object(u), Self::Object(b)) => u.relative_to(b),
+            #[cfg(feature = "cloud")]
+            _ => None,
+        }
     }
 
     /// The files or objects directly under this directory or prefix whose names pass
@@ -200,16 +231,34 @@ pub(crate) fn harl_metadata_of<F: std::io::Read + std::io::Seek>(
     crate::mcap_io::summary::read_metadata(f, *offset, *length).ok()?
 }
 
-fn list_dir(dir: &Path, out: &mut Vec<Location>) -> std::io::Result<()> {
+/// A log found by [`Location::list_logs_with_state`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Listed {
+    /// Where it is.
+    pub location: Location,
+    /// Its size in bytes.
+    pub size: u64,
+    /// When it was last written.
+    pub modified: SystemTime,
+}
+
+/// The candidate logs under `dir`, recursively (hidden folders skipped).
+fn walk_dir(dir: &Path, out: &mut Vec<Listed>) -> std::io::Result<()> {
     for entry in std::fs::read_dir(dir)? {
-        let path = entry?.path();
+        let entry = entry?;
+        let path = entry.path();
+        let meta = entry.metadata()?;
         let hidden = path
             .file_name()
             .is_some_and(|n| n.to_string_lossy().starts_with('.'));
-        if path.is_dir() && !hidden {
-            list_dir(&path, out)?;
-        } else if crate::watch::is_candidate(&path) {
-            out.push(Location::Local(path));
+        if meta.is_dir() && !hidden {
+            walk_dir(&path, out)?;
+        } else if meta.is_file() && crate::watch::is_candidate(&path) {
+            out.push(Listed {
+                location: Location::Local(path),
+                size: meta.len(),
+                modified: meta.modified().unwrap_or(SystemTime::UNIX_EPOCH),
+            });
         }
     }
     Ok(())
@@ -227,6 +276,24 @@ impl std::fmt::Display for StoreFailure {
 }
 
 impl std::error::Error for StoreFailure {}
+
+/// The store refused for good (credentials, permissions, no `cloud` feature) behind an
+/// I/O error: a configuration error (exit 2).
+#[derive(Debug)]
+pub struct StoreRefused(pub String);
+
+impl std::fmt::Display for StoreRefused {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for StoreRefused {}
+
+/// Whether `e` carries a [`StoreRefused`].
+pub fn is_store_refusal(e: &std::io::Error) -> bool {
+    e.get_ref().is_some_and(|inner| inner.is::<StoreRefused>())
+}
 
 /// Whether `e` carries a [`StoreFailure`].
 pub fn is_store_failure(e: &std::io::Error) -> bool {

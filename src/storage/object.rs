@@ -12,10 +12,12 @@
 //! - Reads stream: a task on this module's runtime pulls the object's body and hands
 //!   it over a bounded channel ([`READ_AHEAD`] pieces), so a log is never whole in
 //!   memory. The summary section comes by ranged reads ([`Ranged`]).
-//! - Writes are multipart uploads of [`PART_BYTES`] parts, at most [`PARTS_IN_FLIGHT`]
-//!   at once; nothing is visible until the upload completes, and an upload that is
-//!   dropped unfinished (a failed run) or stopped ([`AbortHandle`], on SIGTERM) is
-//!   aborted, its parts deleted.
+//! - Writes: an object that ends under one part ([`PART_BYTES`]) is one PUT, sent when
+//!   the run succeeded; a larger one is a multipart upload, started when its first
+//!   part is full, at most [`PARTS_IN_FLIGHT`] parts at once. Nothing is visible until
+//!   the PUT or the upload completes, and an upload that is dropped unfinished (a
+//!   failed run) or stopped ([`AbortHandle`], on SIGTERM) is aborted, its parts
+//!   deleted.
 //!
 //! The runtime is this module's own (two threads), so the blocking pipeline threads
 //! only ever wait on channels, never enter a runtime.
@@ -47,7 +49,7 @@ const HANDOFF_BYTES: usize = 1 << 20;
 const ABORT_WAIT: Duration = Duration::from_secs(20);
 
 /// `scheme://bucket/key`.
-#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
 pub struct ObjectUrl {
     scheme: String,
     bucket: String,
@@ -89,6 +91,21 @@ fn retry_config() -> Result<RetryConfig, Error> {
         retry_timeout: Duration::from_secs_f64(env_number("HARL_STORE_RETRY_TIMEOUT_S", 180.0)?),
         ..RetryConfig::default()
     })
+}
+
+/// Whether the store said no for good (credentials, permissions, a bad key or request):
+/// a configuration error, not worth a retry.
+fn refused(e: &object_store::Error) -> bool {
+    use object_store::Error as E;
+    matches!(
+        e,
+        E::PermissionDenied { .. }
+            | E::Unauthenticated { .. }
+            | E::UnknownConfigurationKey { .. }
+            | E::InvalidPath { .. }
+            | E::NotSupported { .. }
+            | E::NotImplemented { .. }
+    )
 }
 
 fn one_line(s: impl std::fmt::Display) -> String {
@@ -141,20 +158,12 @@ impl ObjectUrl {
     }
 
     fn fail(&self, e: object_store::Error) -> Error {
-        use object_store::Error as E;
         match e {
-            E::NotFound { .. } => Error::Open {
+            object_store::Error::NotFound { .. } => Error::Open {
                 file: self.to_string(),
                 source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such object"),
             },
-            E::PermissionDenied { .. }
-            | E::Unauthenticated { .. }
-            | E::UnknownConfigurationKey { .. }
-            | E::InvalidPath { .. }
-            | E::NotSupported { .. }
-            | E::NotImplemented { .. } => {
-                Error::Usage(format!("{self}: the store refused: {}", one_line(e)))
-            }
+            e if refused(&e) => Error::Usage(format!("{self}: the store refused: {}", one_line(e))),
             other => Error::Unavailable {
                 file: self.to_string(),
                 message: one_line(other),
@@ -274,6 +283,59 @@ impl ObjectUrl {
         })
     }
 
+    /// The whole of an object (a frame, a small JSON file).
+    pub fn read_bytes(&self) -> Result<Vec<u8>, Error> {
+        let store = self.store()?;
+        let path = self.path();
+        runtime()
+            .block_on(async move { store.get(&path).await?.bytes().await })
+            .map(|b| b.to_vec())
+            .map_err(|e| self.fail(e))
+    }
+
+    /// Whether the object exists (HEAD).
+    pub fn exists(&self) -> Result<bool, Error> {
+        match self.size() {
+            Ok(_) => Ok(true),
+            Err(Error::Open { .. }) => Ok(false),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Whether any object lies below this key taken as a folder (one listing page).
+    pub fn has_children(&self) -> Result<bool, Error> {
+        let store = self.store()?;
+        let prefix = self.path();
+        let first = runtime().block_on(async move { store.list(Some(&prefix)).next().await });
+        match first {
+            None => Ok(false),
+            Some(Ok(_)) => Ok(true),
+            Some(Err(e)) => Err(self.fail(e)),
+        }
+    }
+
+    /// What lies directly below this key taken as a folder: (object or folder, whether
+    /// it is a folder), sorted.
+    pub fn entries(&self) -> Result<Vec<(ObjectUrl, bool)>, Error> {
+        let store = self.store()?;
+        let prefix = self.path();
+        let listed = runtime()
+            .block_on(async move { store.list_with_delimiter(Some(&prefix)).await })
+            .map_err(|e| self.fail(e))?;
+        let at = |key: &Key| Self {
+            key: key.to_string(),
+            ..self.clone()
+        };
+        let mut out: Vec<(ObjectUrl, bool)> = listed
+            .common_prefixes
+            .iter()
+            .map(|p| (at(p), true))
+            .chain(listed.objects.iter().map(|o| (at(&o.location), false)))
+            .collect();
+        out.sort();
+        Ok(out)
+    }
+
     /// One PUT: the object is whole or absent.
     pub fn put(&self, bytes: &[u8]) -> Result<(), Error> {
         let store = self.store()?;
@@ -287,6 +349,15 @@ impl ObjectUrl {
 
     /// Every object under this prefix.
     pub fn list(&self) -> Result<Vec<ObjectUrl>, Error> {
+        Ok(self
+            .list_with_state()?
+            .into_iter()
+            .map(|(u, ..)| u)
+            .collect())
+    }
+
+    /// Every object under this prefix, with its size and last modification.
+    pub fn list_with_state(&self) -> Result<Vec<(ObjectUrl, u64, std::time::SystemTime)>, Error> {
         let store = self.store()?;
         let prefix = self.path();
         let found: Vec<_> =
@@ -294,12 +365,32 @@ impl ObjectUrl {
         let mut out = Vec::with_capacity(found.len());
         for meta in found {
             let meta = meta.map_err(|e| self.fail(e))?;
-            out.push(Self {
+            let url = Self {
                 key: meta.location.to_string(),
                 ..self.clone()
-            });
+            };
+            out.push((
+                url,
+                meta.size,
+                std::time::SystemTime::from(meta.last_modified),
+            ));
         }
         Ok(out)
+    }
+
+    /// The key of `self` below the prefix `base`, in the same bucket.
+    pub fn relative_to(&self, base: &ObjectUrl) -> Option<String> {
+        if (&self.scheme, &self.bucket) != (&base.scheme, &base.bucket) {
+            return None;
+        }
+        let prefix = base.key.trim_end_matches('/');
+        if prefix.is_empty() {
+            return Some(self.key.clone());
+        }
+        self.key
+            .strip_prefix(prefix)?
+            .strip_prefix('/')
+            .map(str::to_string)
     }
 
     /// The `harl` metadata of a finished labelled object, by ranged reads.
@@ -309,17 +400,13 @@ impl ObjectUrl {
         super::harl_metadata_of(&mut ranged)
     }
 
-    /// Starts a multipart upload to this key.
+    /// Starts writing this key: a single PUT when the object stays under one part, a
+    /// multipart upload (started once the first part is full) when it grows past it.
     pub fn create(&self) -> Result<Upload, Error> {
         let store = self.store()?;
-        let path = self.path();
-        let upload = runtime()
-            .block_on(async move { store.put_multipart(&path).await })
-            .map_err(|e| write_fail(self, e))?;
         let state = Arc::new(UploadState::default());
         let (tx, rx) = tokio::sync::mpsc::channel(PARTS_IN_FLIGHT);
-        let writer = WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
-        runtime().spawn(drive(writer, rx, state.clone()));
+        runtime().spawn(drive(store, self.clone(), rx, state.clone()));
         Ok(Upload {
             tx: Some(tx),
             buf: Vec::with_capacity(HANDOFF_BYTES),
@@ -329,14 +416,14 @@ impl ObjectUrl {
     }
 }
 
+/// A failed write: exit 2 when the store refused (no such bucket among it), else 75.
 fn write_fail(url: &ObjectUrl, e: object_store::Error) -> Error {
-    match url.fail(e) {
-        Error::Open { source, .. } => Error::Write {
-            file: url.to_string(),
-            message: source.to_string(),
-        },
-        other => other,
-    }
+    let ended = Ended::of(e);
+    let name = url.to_string();
+    ended.error(&name).unwrap_or(Error::Write {
+        file: name,
+        message: ended.message(),
+    })
 }
 
 /// The body of an object, read through the module's runtime.
@@ -421,23 +508,65 @@ enum Msg {
     Finish,
 }
 
+/// How an upload ended.
+#[derive(Clone, Debug)]
+enum Ended {
+    Done,
+    Aborted,
+    /// The store refused (credentials, permissions, no such bucket): exit 2.
+    Refused(String),
+    /// The store failed past its retries: exit 75.
+    Failed(String),
+}
+
+impl Ended {
+    fn of(e: object_store::Error) -> Self {
+        match e {
+            // A write finds no object missing, only a bucket.
+            object_store::Error::NotFound { .. } => Self::Refused("no such bucket".into()),
+            e if refused(&e) => Self::Refused(one_line(e)),
+            other => Self::Failed(one_line(other)),
+        }
+    }
+
+    fn message(&self) -> String {
+        match self {
+            Self::Done => "the upload finished".into(),
+            Self::Aborted => "the upload was aborted".into(),
+            Self::Refused(m) | Self::Failed(m) => m.clone(),
+        }
+    }
+
+    /// The error a run ends with when the store ended the upload.
+    fn error(&self, name: &str) -> Option<Error> {
+        match self {
+            Self::Refused(m) => Some(Error::Usage(format!("{name}: the store refused: {m}"))),
+            Self::Failed(m) => Some(Error::Unavailable {
+                file: name.to_string(),
+                message: m.clone(),
+            }),
+            Self::Done | Self::Aborted => None,
+        }
+    }
+}
+
 /// What an upload's task came to: `None` while it runs.
 #[derive(Default)]
 struct UploadState {
-    outcome: Mutex<Option<Result<(), String>>>,
+    outcome: Mutex<Option<Ended>>,
     done: Condvar,
     stop: tokio::sync::Notify,
 }
 
 impl UploadState {
-    fn set(&self, outcome: Result<(), String>) {
+    fn set(&self, outcome: Ended) {
         if let Ok(mut o) = self.outcome.lock() {
             *o = Some(outcome);
         }
         self.done.notify_all();
     }
 
-    fn wait(&self, limit: Duration) -> Option<Result<(), String>> {
+    fn wait(&self, limit: Duration) -> Option<Ended> {
         let guard = self.outcome.lock().ok()?;
         let (guard, _) = self
             .done
@@ -447,31 +576,69 @@ impl UploadState {
     }
 }
 
-const ABORTED: &str = "the upload was aborted";
-
+/// The upload's task: gathers the first part's bytes; finished before they fill a
+/// part, they go as one PUT (one request, and the object is whole or absent); past
+/// that, a multipart upload takes them, at most [`PARTS_IN_FLIGHT`] parts at once, and
+/// is completed on [`Msg::Finish`] or aborted on a stop or a dropped sender.
 async fn drive(
-    mut writer: WriteMultipart,
+    store: Arc<dyn ObjectStore>,
+    url: ObjectUrl,
     mut rx: tokio::sync::mpsc::Receiver<Msg>,
     state: Arc<UploadState>,
 ) {
+    let path = url.path();
+    let mut first: Vec<Bytes> = Vec::new();
+    let mut gathered = 0usize;
+    let mut writer: Option<WriteMultipart> = None;
+    async fn abort(writer: Option<WriteMultipart>) {
+        if let Some(w) = writer {
+            let _ = w.abort().await;
+        }
+    }
     let outcome = loop {
         tokio::select! {
             _ = state.stop.notified() => {
-                let _ = writer.abort().await;
-                break Err(ABORTED.to_string());
+                abort(writer).await;
+                break Ended::Aborted;
             }
             msg = rx.recv() => match msg {
                 Some(Msg::Data(bytes)) => {
-                    if let Err(e) = writer.wait_for_capacity(PARTS_IN_FLIGHT).await {
-                        let _ = writer.abort().await;
-                        break Err(one_line(e));
+                    if let Some(w) = writer.as_mut() {
+                        if let Err(e) = w.wait_for_capacity(PARTS_IN_FLIGHT).await {
+                            abort(writer).await;
+                            break Ended::of(e);
+                        }
+                        w.put(bytes);
+                        continue;
                     }
-                    writer.put(bytes);
+                    gathered += bytes.len();
+                    first.push(bytes);
+                    if gathered >= PART_BYTES {
+                        match store.put_multipart(&path).await {
+                            Ok(upload) => {
+                                let mut w = WriteMultipart::new_with_chunk_size(upload, PART_BYTES);
+                                for b in first.drain(..) {
+                                    w.put(b);
+                                }
+                                writer = Some(w);
+                            }
+                            Err(e) => break Ended::of(e),
+                        }
+                    }
                 }
-                Some(Msg::Finish) => break writer.finish().await.map(|_| ()).map_err(one_line),
+                Some(Msg::Finish) => {
+                    let result = match writer {
+                        Some(w) => w.finish().await.map(|_| ()),
+                        None => store
+                            .put(&path, first.drain(..).collect::<PutPayload>())
+                            .await
+                            .map(|_| ()),
+                    };
+                    break result.map_or_else(Ended::of, |()| Ended::Done);
+                }
                 None => {
-                    let _ = writer.abort().await;
-                    break Err(ABORTED.to_string());
+                    abort(writer).await;
+                    break Ended::Aborted;
                 }
             }
         }
@@ -499,12 +666,10 @@ impl AbortHandle {
         let _ = self.0.wait(ABORT_WAIT);
     }
 
-    /// Why the upload failed, when the store failed it (not an abort).
-    pub fn store_failure(&self) -> Option<String> {
-        match self.0.outcome.lock().ok()?.as_ref()? {
-            Err(m) if m != ABORTED => Some(m.clone()),
-            _ => None,
-        }
+    /// The error the store ended the upload with (not an abort): exit 2 when it
+    /// refused, 75 when it stayed unavailable.
+    pub fn store_failure(&self, name: &str) -> Option<Error> {
+        self.0.outcome.lock().ok()?.as_ref()?.error(name)
     }
 }
 
@@ -532,8 +697,7 @@ impl Upload {
             let why = self
                 .state
                 .wait(ABORT_WAIT)
-                .and_then(Result::err)
-                .unwrap_or_else(|| "the upload stopped".into());
+                .map_or_else(|| "the upload stopped".into(), |e| e.message());
             Err(std::io::Error::other(StoreFailure(why)))
         }
     }
@@ -550,12 +714,11 @@ impl Upload {
             .tx
             .take()
             .ok_or_else(|| fail("already finished".into()))?;
-        if tx.blocking_send(Msg::Finish).is_err() {
-            drop(tx);
-        }
+        // A send that fails finds the task ended; its outcome says why.
+        let _ = tx.blocking_send(Msg::Finish);
         match self.state.wait(Duration::from_secs(24 * 3600)) {
-            Some(Ok(())) => Ok(()),
-            Some(Err(m)) => Err(fail(m)),
+            Some(Ended::Done) => Ok(()),
+            Some(e) => Err(e.error(&name).unwrap_or_else(|| fail(e.message()))),
             None => Err(fail("the upload did not finish".into())),
         }
     }

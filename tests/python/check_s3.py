@@ -12,17 +12,23 @@ loopback, path-style, plain HTTP).
    (parts were sent, then the upload deleted): no object, no pending upload.
 3. A missing object: exit 3, one line naming it; nothing written.
 4. A refused connection and a store that only ever throttles (503 SlowDown): exit 75
-   after the store's retries, one line each.
+   after the store's retries, one line each; an output to a bucket that does not exist:
+   exit 2 (the store refused), one line.
 5. A store that throttles the first requests, then answers: the retries carry the run
    through (exit 0).
 6. `harl batch` with the manifest, the inputs (a prefix) and PREFIX in the bucket, in 2
-   shards: every log labelled once, a rerun skips all of them (ranged reads of the
+   shards: every log labelled once, each output (under one part) one PUT, a rerun skips all of them (ranged reads of the
    outputs' metadata), `harl batch report` over the bucket; SIGTERM while an output is
    uploading: exit 75, no object, no pending upload, and the rerun finishes the rest.
+7. `harl watch` from a prefix to a prefix: each log labelled once into the same folder
+   below DST, as on disk; a restarted watcher skips them.
+8. `harl import a2d2` from the fixture tree uploaded to the bucket, into the bucket: the
+   same messages as imported from disk; a missing prefix: exit 3, one line.
 Exit 0, or 1 naming what is wrong.
 """
 
 import http.client
+import json
 import http.server
 import os
 import re
@@ -105,6 +111,12 @@ def serve(handler):
     return srv
 
 
+def messages_of_label(harl, log, tmp):
+    out = os.path.join(tmp, "local-" + os.path.basename(log))
+    subprocess.run([harl, "label", log, "-o", out, "--quiet"], check=True)
+    return messages(out)
+
+
 def parts_of(s3, key, since):
     pat = re.compile(r'"PUT /%s/%s\?[^"]*partNumber=(\d+)' % (s3.bucket, re.escape(key)))
     return sorted({int(m.group(1)) for line in s3.requests()[since:] for m in [pat.search(line)] if m})
@@ -180,6 +192,11 @@ def main():
               f"throttled: exit {r.returncode}: {r.stderr}")
         check(Throttle.seen >= 2, f"throttled: the store was asked {Throttle.seen} times, expected retries")
 
+        # 4b. No such bucket: the store refused, exit 2, one line.
+        r = run(harl, ["label", big, "-o", "s3://no-such-bucket/x.mcap"], env, timeout=120)
+        check(r.returncode == 2 and "no-such-bucket" in error_line(r) and len(r.stderr.splitlines()) == 1,
+              f"no such bucket: exit {r.returncode}: {r.stderr}")
+
         # 5. Throttled at first, then answering.
         Throttle.budget, Throttle.seen, Throttle.upstream = 2, 0, ("127.0.0.1", s3.port)
         r = run(harl, ["label", s3.url("in/big.mcap"), "-o", s3.url("out/t.labelled.mcap"), "--quiet"], slow,
@@ -197,12 +214,19 @@ def main():
         s3.put(os.path.join(tmp, "m.txt"), "manifest.txt")
         prefix = s3.url("batch")
         statuses = []
+        since = len(s3.requests())
         for shard in (0, 1):
             r = run(harl, ["batch", "--manifest", s3.url("manifest.txt"), "--out", prefix, "--shard-index",
                            str(shard), "--shard-count", "2", "--threads", "1"], env)
             check(r.returncode == 0, f"batch shard {shard}: exit {r.returncode}: {r.stderr}")
             statuses += re.findall(r'"status":"(\w+)"', r.stdout)
         check(statuses == ["done"] * 4, f"batch: statuses {statuses}")
+        for i in range(4):
+            key = re.escape(f"/{s3.bucket}/batch/run{i}.labelled.mcap")
+            puts = [x for x in s3.requests()[since:] if re.search(r'"PUT %s[ ?]' % key, x)]
+            multipart = [x for x in s3.requests()[since:] if re.search(r'"POST %s\?' % key, x)]
+            check(len(puts) == 1 and not multipart,
+                  f"batch: run{i}'s output (under one part) expected as one PUT, found {puts + multipart}")
         want_keys = [f"batch/_reports/shard-{i}-of-2.json" for i in (0, 1)] + \
                     [f"batch/run{i}.labelled.mcap" for i in range(4)]
         check(s3.keys("batch/") == sorted(want_keys), f"batch: keys {s3.keys('batch/')}")
@@ -231,8 +255,45 @@ def main():
         check(not s3.pending_uploads(), f"SIGTERM: pending uploads {s3.pending_uploads()}")
         r = run(harl, ["batch", "--manifest", os.path.join(tmp, "m2.txt"), "--out", prefix, "--threads", "1"], env)
         check(r.returncode == 0 and '"status":"done"' in r.stdout, f"SIGTERM rerun: {r.stdout} {r.stderr}")
+
+        # 7. `harl watch` from a prefix to a prefix, keeping the folders below it.
+        for i in range(2):
+            s3.put(os.path.join(tmp, f"run{i}.mcap"), f"landing/car{i}/run{i}.mcap")
+        watch = [harl, "watch", s3.url("landing/"), s3.url("watched"), "--once", "--interval", "0.3",
+                 "--threads", "1"]
+        r = run(harl, watch[1:], env)
+        got = sorted((x["status"], x.get("output")) for x in map(json.loads, r.stdout.splitlines()))
+        want = [("labelled", s3.url(f"watched/car{i}/run{i}.labelled.mcap")) for i in range(2)]
+        check(r.returncode == 0 and got == want, f"watch: exit {r.returncode}, {got}: {r.stderr[-500:]}")
+        s3.get("watched/car1/run1.labelled.mcap", os.path.join(tmp, "w1.mcap"))
+        check(messages(os.path.join(tmp, "w1.mcap")) == messages_of_label(harl, os.path.join(tmp, "run1.mcap"), tmp),
+              "watch: the watched output differs from the same log labelled on disk")
+        r = run(harl, watch[1:], env)
+        check(r.returncode == 0 and re.findall(r'"status":"(\w+)"', r.stdout) == ["skipped"] * 2,
+              f"watch restarted: {r.stdout} {r.stderr[-300:]}")
+        # 8. `harl import a2d2` from a bucket (the fixture tree uploaded as objects), to
+        # the bucket: the same messages as imported from disk; a sequence folder that is
+        # not there: exit 3, one line.
+        root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "fixtures", "a2d2")
+        for dirpath, _, names in os.walk(root):
+            for n in names:
+                rel = os.path.relpath(os.path.join(dirpath, n), root)
+                s3.put(os.path.join(dirpath, n), "datasets/a2d2/" + rel.replace(os.sep, "/"))
+        seq = ["--sequence", "20180807_145028", "--quiet"]
+        disk = os.path.join(tmp, "a2d2-disk.mcap")
+        r = run(harl, ["import", "a2d2", root, "-o", disk, *seq], env)
+        check(r.returncode == 0, f"import from disk: exit {r.returncode}: {r.stderr[-500:]}")
+        r = run(harl, ["import", "a2d2", s3.url("datasets/a2d2"), "-o", s3.url("imported/a2d2.mcap"), *seq], env)
+        if check(r.returncode == 0, f"import from the bucket: exit {r.returncode}: {r.stderr[-500:]}"):
+            s3.get("imported/a2d2.mcap", os.path.join(tmp, "a2d2-s3.mcap"))
+            check(messages(os.path.join(tmp, "a2d2-s3.mcap")) == messages(disk),
+                  "import from the bucket: messages differ from the import from disk")
+        r = run(harl, ["import", "a2d2", s3.url("datasets/none"), "-o", os.path.join(tmp, "none.mcap")], env)
+        check(r.returncode == 3 and "s3://harl/datasets/none" in error_line(r) and len(r.stderr.splitlines()) == 1,
+              f"import from a missing prefix: exit {r.returncode}: {r.stderr}")
+
         print(f"check_s3: {size / 1e6:.1f} MB log through moto (multipart, aborted, missing, refused, throttled), "
-              f"batch of 4 in 2 shards and a SIGTERM mid-upload; {len(s3.requests())} requests")
+              f"batch of 4 in 2 shards, a SIGTERM mid-upload, watch over a prefix, import a2d2 from the bucket; {len(s3.requests())} requests")
     for f in FAILS:
         print("FAIL", f)
     sys.exit(1 if FAILS else 0)

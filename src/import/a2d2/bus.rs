@@ -164,7 +164,7 @@ fn signal(
 
 /// Reads the signals harl needs, on the bus's own clock (see [`choose_clock`]).
 pub(super) fn read_bus(file: &Path, mapping: &ActionMapping) -> Result<Bus, ImportError> {
-    let f = std::fs::File::open(file).map_err(|e| ImportError::read(file, e))?;
+    let f = crate::storage::tree::open(file).map_err(|e| ImportError::read(file, e))?;
     let parsed: BusFile =
         serde_json::from_reader(BufReader::with_capacity(1 << 20, f)).map_err(|e| {
             ImportError::invalid(

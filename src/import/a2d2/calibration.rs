@@ -53,7 +53,7 @@ fn matrix(file: &Path, key: &str, v: Option<&serde_json::Value>) -> Result<[f64;
 }
 
 pub(super) fn read_calibration(file: &Path, camera: &str) -> Result<Calibration, ImportError> {
-    let bytes = std::fs::read(file).map_err(|e| ImportError::read(file, e))?;
+    let bytes = crate::storage::tree::read(file).map_err(|e| ImportError::read(file, e))?;
     let value: serde_json::Value = serde_json::from_slice(&bytes)
         .map_err(|e| ImportError::invalid(file, "cams_lidars.json", "a JSON object", e))?;
     let cameras = value.get("cameras").and_then(|c| c.as_object());

@@ -28,7 +28,8 @@ fn prepare(
     pixels: &mut Vec<u8>,
     warned_size: &mut bool,
 ) -> Result<Prepared, ImportError> {
-    let png = std::fs::read(&frame.png).map_err(|e| ImportError::read(&frame.png, e))?;
+    let png =
+        crate::storage::tree::read(&frame.png).map_err(|e| ImportError::read(&frame.png, e))?;
     let header = crate::import::png::check(&png)
         .map_err(|p| ImportError::invalid(&frame.png, "camera frame", p.expected, p.found))?;
     let calib = &plan.calibration;
@@ -80,7 +81,7 @@ fn class_ids(
     pixels: &mut Vec<u8>,
     unknown: &mut Unknown,
 ) -> Result<Vec<u8>, ImportError> {
-    let bytes = std::fs::read(label).map_err(|e| ImportError::read(label, e))?;
+    let bytes = crate::storage::tree::read(label).map_err(|e| ImportError::read(label, e))?;
     crate::import::png::check(&bytes)
         .map_err(|p| ImportError::invalid(label, "label image", p.expected, p.found))?;
     let bad =

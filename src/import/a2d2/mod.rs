@@ -219,12 +219,14 @@ pub fn plan(args: &A2d2Args) -> Result<Plan, ImportError> {
     args.action.validate()?;
     let classes = match &args.class_map {
         Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| ImportError::ClassMap {
-                file: path.display().to_string(),
-                entry: "file".into(),
-                expected: "a readable TOML file".into(),
-                found: e.to_string(),
-            })?;
+            let text = crate::storage::tree::read(path)
+                .and_then(|b| String::from_utf8(b).map_err(std::io::Error::other))
+                .map_err(|e| ImportError::ClassMap {
+                    file: path.display().to_string(),
+                    entry: "file".into(),
+                    expected: "a readable TOML file".into(),
+                    found: e.to_string(),
+                })?;
             ClassTable::parse(&text, &path.display().to_string())?
         }
         None => ClassTable::a2d2()?,
@@ -306,7 +308,7 @@ pub fn plan(args: &A2d2Args) -> Result<Plan, ImportError> {
 
 /// Warns about colours the dataset lists that the class map lacks.
 fn check_class_list(file: &Path, classes: &ClassTable) -> Result<(), ImportError> {
-    let bytes = std::fs::read(file).map_err(|e| ImportError::read(file, e))?;
+    let bytes = crate::storage::tree::read(file).map_err(|e| ImportError::read(file, e))?;
     let listed: BTreeMap<String, String> = serde_json::from_slice(&bytes).map_err(|e| {
         ImportError::invalid(file, "class list", "{\"#rrggbb\": \"class name\", ...}", e)
     })?;

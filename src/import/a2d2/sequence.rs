@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use super::{A2d2Args, name_of, usage};
 use crate::import::ImportError;
+use crate::storage::tree;
 
 /// The dataset's packages, as their folders are named.
 pub const PACKAGES: [&str; 3] = [
@@ -42,18 +43,24 @@ pub(super) struct Frame {
 
 /// The folders inside `dir`, sorted; unreadable entries are skipped.
 fn subfolders(dir: &Path) -> Result<Vec<PathBuf>, ImportError> {
-    let mut out: Vec<PathBuf> = std::fs::read_dir(dir)
+    Ok(tree::read_dir(dir)
         .map_err(|e| ImportError::read(dir, e))?
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    out.sort();
-    Ok(out)
+        .into_iter()
+        .filter_map(|(p, is_dir)| is_dir.then_some(p))
+        .collect())
+}
+
+/// The files directly in `dir` (none when it cannot be read), sorted.
+fn files_in(dir: &Path) -> Vec<PathBuf> {
+    tree::read_dir(dir)
+        .unwrap_or_default()
+        .into_iter()
+        .filter_map(|(p, is_dir)| (!is_dir).then_some(p))
+        .collect()
 }
 
 fn is_sequence(dir: &Path, camera: &str) -> bool {
-    dir.join("camera").join(format!("cam_{camera}")).is_dir()
+    tree::is_dir(&dir.join("camera").join(format!("cam_{camera}")))
 }
 
 fn find_sequences(dir: &Path, camera: &str, depth: usize, out: &mut Vec<PathBuf>) {
@@ -77,14 +84,9 @@ fn find_sequences(dir: &Path, camera: &str, depth: usize, out: &mut Vec<PathBuf>
 /// folder of the same-named sequence of a sibling package.
 pub(super) fn find_bus(seq: &Path, name: &str) -> Option<PathBuf> {
     let in_folder = |bus: PathBuf| -> Option<PathBuf> {
-        let mut files: Vec<PathBuf> = std::fs::read_dir(&bus)
-            .ok()?
-            .filter_map(Result::ok)
-            .map(|e| e.path())
-            .filter(|p| name_of(p).ends_with("_bus_signals.json") && p.is_file())
-            .collect();
-        files.sort();
-        files.into_iter().next()
+        files_in(&bus)
+            .into_iter()
+            .find(|p| name_of(p).ends_with("_bus_signals.json"))
     };
     if let Some(f) = in_folder(seq.join("bus")) {
         return Some(f);
@@ -102,7 +104,7 @@ pub(super) fn find_above(seq: &Path, name: &str) -> Option<PathBuf> {
     seq.ancestors()
         .take(4)
         .map(|d| d.join(name))
-        .find(|p| p.is_file())
+        .find(|p| tree::is_file(p))
 }
 
 pub(super) fn choose_sequence(args: &A2d2Args) -> Result<Sequence, ImportError> {
@@ -161,8 +163,8 @@ pub(super) fn choose_sequence(args: &A2d2Args) -> Result<Sequence, ImportError> 
     }
     // One sequence, perhaps in several packages: the copy with labels, then with bus
     // signals, is the most complete.
-    let labels = |p: &PathBuf| p.join("label").join(format!("cam_{camera}")).is_dir();
-    let score = |p: &PathBuf| (labels(p), p.join("bus").is_dir());
+    let labels = |p: &PathBuf| tree::is_dir(&p.join("label").join(format!("cam_{camera}")));
+    let score = |p: &PathBuf| (labels(p), tree::is_dir(&p.join("bus")));
     let best = found
         .iter()
         .max_by(|a, b| score(a).cmp(&score(b)).then_with(|| b.cmp(a)))
@@ -177,7 +179,7 @@ pub(super) fn choose_sequence(args: &A2d2Args) -> Result<Sequence, ImportError> 
         name: name_of(&best),
         package,
         frames_dir: best.join("camera").join(format!("cam_{camera}")),
-        labels_dir: labels_dir.is_dir().then_some(labels_dir),
+        labels_dir: tree::is_dir(&labels_dir).then_some(labels_dir),
         dir: best,
     })
 }
@@ -190,7 +192,7 @@ fn dedup(mut names: Vec<String>) -> Vec<String> {
 
 /// cam_tstamp of a frame json, checked against the camera's name.
 fn frame_time(json: &Path, camera: &str) -> Result<u64, ImportError> {
-    let bytes = std::fs::read(json).map_err(|e| match e.kind() {
+    let bytes = tree::read(json).map_err(|e| match e.kind() {
         std::io::ErrorKind::NotFound => ImportError::Missing {
             file: json.with_extension("png").display().to_string(),
             what: "frame json",
@@ -230,14 +232,28 @@ fn frame_time(json: &Path, camera: &str) -> Result<u64, ImportError> {
 
 pub(super) fn list_frames(seq: &Sequence, camera: &str) -> Result<Vec<Frame>, ImportError> {
     let token = format!("_camera_{}_", camera.replace('_', ""));
-    let mut pngs: Vec<PathBuf> = std::fs::read_dir(&seq.frames_dir)
-        .map_err(|e| ImportError::read(&seq.frames_dir, e))?
-        .filter_map(Result::ok)
-        .map(|e| e.path())
+    let listed =
+        tree::read_dir(&seq.frames_dir).map_err(|e| ImportError::read(&seq.frames_dir, e))?;
+    let jsons: std::collections::BTreeSet<PathBuf> = listed
+        .iter()
+        .filter(|(p, is_dir)| !is_dir && name_of(p).ends_with(".json"))
+        .map(|(p, _)| p.clone())
+        .collect();
+    let mut pngs: Vec<PathBuf> = listed
+        .into_iter()
+        .map(|(p, _)| p)
         .filter(|p| {
             let n = name_of(p);
             n.ends_with(".png") && n.contains(&token)
         })
+        .collect();
+    // The label images, listed once (not one look-up a frame: on a store, a request).
+    let labels: std::collections::BTreeSet<PathBuf> = seq
+        .labels_dir
+        .as_deref()
+        .map(files_in)
+        .unwrap_or_default()
+        .into_iter()
         .collect();
     if pngs.is_empty() {
         return Err(ImportError::NotFound {
@@ -251,6 +267,13 @@ pub(super) fn list_frames(seq: &Sequence, camera: &str) -> Result<Vec<Frame>, Im
     let mut frames: Vec<Frame> = Vec::with_capacity(pngs.len());
     for png in pngs {
         let json = png.with_extension("json");
+        if !jsons.contains(&json) {
+            return Err(ImportError::Missing {
+                file: png.display().to_string(),
+                what: "frame json",
+                expected: format!("{} beside it", name_of(&json)),
+            });
+        }
         let t_ns = frame_time(&json, camera)?;
         if let Some(last) = frames.last()
             && t_ns <= last.t_ns
@@ -276,7 +299,7 @@ pub(super) fn list_frames(seq: &Sequence, camera: &str) -> Result<Vec<Frame>, Im
         }
         let label = seq.labels_dir.as_ref().and_then(|dir| {
             let path = dir.join(name_of(&png).replacen("_camera_", "_label_", 1));
-            path.is_file().then_some(path)
+            labels.contains(&path).then_some(path)
         });
         frames.push(Frame { png, label, t_ns });
     }
