@@ -11,7 +11,8 @@
 //!   or a bad URL exit 2.
 //! - Reads stream: a task on this module's runtime pulls the object's body and hands
 //!   it over a bounded channel ([`READ_AHEAD`] pieces), so a log is never whole in
-//!   memory. The summary section comes by ranged reads ([`Ranged`]).
+//!   memory. The summary section comes by ranged reads ([`Ranged`]): the object's
+//!   last 64 KiB in the first request, which also tells its size.
 //! - Writes: an object that ends under one part ([`PART_BYTES`]) is one PUT, sent when
 //!   the run succeeded; a larger one is a multipart upload, started when its first
 //!   part is full, at most [`PARTS_IN_FLIGHT`] parts at once. Nothing is visible until
@@ -231,8 +232,7 @@ impl ObjectUrl {
     /// Opens the object for reading: its summary by ranged reads, then a stream of its
     /// body from the start.
     pub fn open(&self) -> Result<(Box<dyn Read + Send>, Option<Summary>), Error> {
-        let size = self.size()?;
-        let mut ranged = Ranged::new(self, size)?;
+        let mut ranged = Ranged::open(self)?;
         let summary =
             crate::mcap_io::summary::read_summary(&mut ranged).map_err(|e| Error::Unavailable {
                 file: self.to_string(),
@@ -395,8 +395,7 @@ impl ObjectUrl {
 
     /// The `harl` metadata of a finished labelled object, by ranged reads.
     pub fn harl_metadata(&self) -> Option<BTreeMap<String, String>> {
-        let size = self.size().ok()?;
-        let mut ranged = Ranged::new(self, size).ok()?;
+        let mut ranged = Ranged::open(self).ok()?;
         super::harl_metadata_of(&mut ranged)
     }
 
@@ -450,22 +449,54 @@ impl Read for ObjectReader {
     }
 }
 
-/// Ranged reads of an object as `Read + Seek` (each read one request): the footer, the
-/// summary section, a metadata record.
+/// Ranged reads of an object as `Read + Seek`: the footer, the summary section, a
+/// metadata record. The object's last [`TAIL_BYTES`] come with the first request (a
+/// suffix range, which also gives the size: no HEAD); a read inside them costs no
+/// request, any other one request.
 pub struct Ranged {
     store: Arc<dyn ObjectStore>,
     path: Key,
     size: u64,
     pos: u64,
+    /// Where the tail starts, and its bytes.
+    tail: (u64, Bytes),
 }
 
+/// Bytes fetched from an object's end when it is opened: the footer and, for most logs,
+/// the summary section.
+const TAIL_BYTES: u64 = 64 << 10;
+
 impl Ranged {
-    fn new(url: &ObjectUrl, size: u64) -> Result<Self, Error> {
+    /// One suffix-range GET (a missing object: [`Error::Open`], exit 3). A store that
+    /// refuses suffix ranges on an empty object is asked by HEAD.
+    fn open(url: &ObjectUrl) -> Result<Self, Error> {
+        let store = url.store()?;
+        let path = url.path();
+        let options = object_store::GetOptions {
+            range: Some(object_store::GetRange::Suffix(TAIL_BYTES)),
+            ..Default::default()
+        };
+        let (s, p) = (store.clone(), path.clone());
+        let got = runtime().block_on(async move {
+            let r = s.get_opts(&p, options).await?;
+            let (size, start) = (r.meta.size, r.range.start);
+            Ok::<_, object_store::Error>((size, start, r.bytes().await?))
+        });
+        let (size, tail) = match got {
+            Ok((size, start, bytes)) => (size, (start, bytes)),
+            Err(e @ object_store::Error::NotFound { .. }) => return Err(url.fail(e)),
+            Err(e) => match url.size() {
+                Ok(0) => (0, (0, Bytes::new())),
+                Ok(_) => return Err(url.fail(e)),
+                Err(head) => return Err(head),
+            },
+        };
         Ok(Self {
-            store: url.store()?,
-            path: url.path(),
+            store,
+            path,
             size,
             pos: 0,
+            tail,
         })
     }
 }
@@ -476,6 +507,14 @@ impl Read for Ranged {
             return Ok(0);
         }
         let end = self.size.min(self.pos + buf.len() as u64);
+        let (start, tail) = &self.tail;
+        if self.pos >= *start && end <= start + tail.len() as u64 {
+            let from = (self.pos - start) as usize;
+            let n = (end - self.pos) as usize;
+            buf[..n].copy_from_slice(&tail[from..from + n]);
+            self.pos = end;
+            return Ok(n);
+        }
         let store = self.store.clone();
         let path = self.path.clone();
         let range = self.pos..end;
