@@ -16,7 +16,10 @@
 //!
 //! PREFIX, inputs and the manifest may each be local or in a bucket (`s3://`, `gs://`,
 //! `az://`, with the `cloud` feature): the skip reads an object's metadata by ranged
-//! reads, outputs are multipart uploads aborted on failure or SIGTERM.
+//! reads, and the output is written only if the object is still what the skip check saw
+//! (absent, or that version: conditional PUTs; a multipart upload checked before it is
+//! completed), so two attempts at one index never overwrite each other; an upload is
+//! aborted on failure or SIGTERM.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -259,6 +262,8 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
         shown: String,
         name: String,
         output: Location,
+        /// Replace what the skip check saw, and nothing newer.
+        condition: crate::storage::Condition,
         opened: Option<Result<crate::files::Input, Error>>,
     }
     let (tx, rx) = std::sync::mpsc::sync_channel::<Next>(1);
@@ -272,13 +277,15 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
                 let name = input.file_name();
                 let output = prefix.join(&labelled_name(input));
                 let shown = input.to_string();
-                let opened = (!crate::watch::done_by(output.harl_metadata(), &name, config))
+                let state = output.state();
+                let opened = (!crate::watch::done_by(state.metadata, &name, config))
                     .then(|| crate::files::open_input(&shown));
                 let next = Next {
                     item,
                     shown,
                     name,
                     output,
+                    condition: state.condition,
                     opened,
                 };
                 if tx.send(next).is_err() {
@@ -290,6 +297,20 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
             for l in commit_rx {
                 let committed = l.out.commit(l.sink);
                 release(l.item);
+                if let Err(Error::Conflict { .. }) = committed {
+                    // Another attempt at this index wrote the output after the skip
+                    // check: its labels are these (labelling is deterministic).
+                    line(serde_json::json!({
+                        "input": l.shown, "output": l.output.to_string(), "status": "skipped",
+                        "reason": "written meanwhile by another attempt",
+                    }));
+                    report_ref
+                        .lock()
+                        .expect("the report's lock")
+                        .skipped
+                        .push(l.shown);
+                    continue;
+                }
                 committed?;
                 line(serde_json::json!({
                     "input": l.shown, "output": l.output.to_string(), "status": "done",
@@ -310,6 +331,7 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
                     shown,
                     name,
                     output,
+                    condition,
                     opened,
                 } = next;
                 let Some(opened) = opened else {
@@ -338,7 +360,8 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
                         write_options: crate::mcap_io::write_options(&o.config.output, o.threads),
                         allow_empty: false,
                     };
-                    let (out, sink) = crate::files::Output::create(&output.to_string())?;
+                    let (out, sink) =
+                        crate::files::Output::create_if(&output.to_string(), condition)?;
                     hold(item, out.pending());
                     crate::files::label_uncommitted(stream, out, sink, options, Arc::new(Quiet))
                 });

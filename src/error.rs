@@ -109,6 +109,14 @@ pub enum Error {
         /// What the store said.
         message: String,
     },
+    /// A conditional write found the object changed since it was looked at (another
+    /// attempt wrote it): nothing was written; a rerun finds that attempt's output
+    /// (exit 75).
+    #[error("{file}: written meanwhile by another run; this run wrote nothing")]
+    Conflict {
+        /// The object.
+        file: String,
+    },
     /// The output cannot be written.
     #[error("{file}: cannot write: {message}")]
     Write {
@@ -128,7 +136,7 @@ impl Error {
                 source: ReadError::Io { source, .. },
                 ..
             } if crate::storage::is_store_failure(source) => ErrorKind::Transient,
-            Self::Unavailable { .. } => ErrorKind::Transient,
+            Self::Unavailable { .. } | Self::Conflict { .. } => ErrorKind::Transient,
             Self::Open { .. }
             | Self::Read { .. }
             | Self::Decode { .. }

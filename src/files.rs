@@ -239,6 +239,16 @@ impl Pending {
 impl Output {
     /// Starts writing `spec`: a path, `file://` or object URL, or `-`.
     pub fn create(spec: &str) -> Result<(Self, Sink), Error> {
+        Self::create_if(spec, crate::storage::Condition::Any)
+    }
+
+    /// As [`Output::create`], the write to an object happening only under `condition`
+    /// (a local file is renamed over whatever is there).
+    pub fn create_if(
+        spec: &str,
+        #[cfg_attr(not(feature = "cloud"), allow(unused_variables))]
+        condition: crate::storage::Condition,
+    ) -> Result<(Self, Sink), Error> {
         if spec == "-" {
             let sink = Sink::Stdout(NoSeek::new(BufWriter::new(std::io::stdout())));
             return Ok((
@@ -262,7 +272,7 @@ impl Output {
             }
             #[cfg(feature = "cloud")]
             Location::Object(url) => {
-                let upload = url.create()?;
+                let upload = url.create(condition)?;
                 let handle = upload.abort_handle();
                 Ok((
                     Self {

@@ -137,6 +137,20 @@ impl Location {
         }
     }
 
+    /// The target's `harl` metadata and the write condition that replaces what is
+    /// there now and nothing newer ([`Condition::Absent`] when nothing is; for a local
+    /// file, [`Condition::Any`]).
+    pub fn state(&self) -> TargetState {
+        match self {
+            Self::Local(_) => TargetState {
+                metadata: self.harl_metadata(),
+                condition: Condition::Any,
+            },
+            #[cfg(feature = "cloud")]
+            Self::Object(u) => u.state(),
+        }
+    }
+
     /// Every `*.mcap` log under this directory or prefix that `harl batch` and `harl
     /// watch` take as input (not hidden, not already labelled), sorted.
     pub fn list_logs(&self) -> Result<Vec<Location>, Error> {
@@ -229,6 +243,30 @@ pub(crate) fn harl_metadata_of<F: std::io::Read + std::io::Seek>(
     let summary = crate::mcap_io::summary::read_summary(f).ok()??;
     let (_, offset, length) = summary.metadata_indexes.iter().find(|m| m.0 == "harl")?;
     crate::mcap_io::summary::read_metadata(f, *offset, *length).ok()?
+}
+
+/// When a write may replace what is at its target. Stores that take conditions (S3's
+/// If-None-Match and If-Match on PUT, as object_store sends them) apply them
+/// atomically to a single PUT; a multipart upload is checked by HEAD just before it is
+/// completed; local files are renamed over whatever is there.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum Condition {
+    /// Whatever is there.
+    #[default]
+    Any,
+    /// Only if nothing is there.
+    Absent,
+    /// Only if the object is still this version (its ETag).
+    Version(String),
+}
+
+/// What [`Location::state`] found at a target.
+#[derive(Debug, Clone, Default)]
+pub struct TargetState {
+    /// The `harl` metadata record, when the target is a finished log with one.
+    pub metadata: Option<BTreeMap<String, String>>,
+    /// The condition under which a write replaces exactly what was found.
+    pub condition: Condition,
 }
 
 /// A log found by [`Location::list_logs_with_state`].

@@ -18,7 +18,9 @@
 //!   part is full, at most [`PARTS_IN_FLIGHT`] parts at once. Nothing is visible until
 //!   the PUT or the upload completes, and an upload that is dropped unfinished (a
 //!   failed run) or stopped ([`AbortHandle`], on SIGTERM) is aborted, its parts
-//!   deleted.
+//!   deleted. A write may be conditional ([`Condition`]): the PUT carries it
+//!   (`If-None-Match: *`, `If-Match`), a multipart upload is checked by HEAD before it
+//!   is completed; a condition that failed is [`Error::Conflict`], nothing written.
 //!
 //! The runtime is this module's own (two threads), so the blocking pipeline threads
 //! only ever wait on channels, never enter a runtime.
@@ -31,9 +33,12 @@ use std::time::Duration;
 use ::bytes::Bytes;
 use futures_util::StreamExt;
 use object_store::path::Path as Key;
-use object_store::{ObjectStore, ObjectStoreExt, PutPayload, RetryConfig, WriteMultipart};
+use object_store::{
+    ObjectStore, ObjectStoreExt, PutMode, PutOptions, PutPayload, RetryConfig, UpdateVersion,
+    WriteMultipart,
+};
 
-use super::StoreFailure;
+use super::{Condition, StoreFailure};
 use crate::error::Error;
 use crate::mcap_io::summary::Summary;
 
@@ -184,37 +189,39 @@ impl ObjectUrl {
             return Ok(s.clone());
         }
         let retry = retry_config()?;
-        let refused = |e: object_store::Error| {
-            Error::Usage(format!("{self}: cannot set up the store: {}", one_line(e)))
-        };
-        let store: Arc<dyn ObjectStore> = match self.scheme.as_str() {
-            "s3" => Arc::new(
-                object_store::aws::AmazonS3Builder::from_env()
-                    .with_bucket_name(&self.bucket)
+        fn shared<S: ObjectStore>(
+            built: object_store::Result<S>,
+        ) -> object_store::Result<Arc<dyn ObjectStore>> {
+            built.map(|s| Arc::new(s) as Arc<dyn ObjectStore>)
+        }
+        use object_store::{aws, azure, gcp};
+        let bucket = self.bucket.as_str();
+        let store = match self.scheme.as_str() {
+            "s3" => shared(
+                aws::AmazonS3Builder::from_env()
+                    .with_bucket_name(bucket)
                     .with_retry(retry)
-                    .build()
-                    .map_err(refused)?,
+                    .build(),
             ),
-            "gs" => Arc::new(
-                object_store::gcp::GoogleCloudStorageBuilder::from_env()
-                    .with_bucket_name(&self.bucket)
+            "gs" => shared(
+                gcp::GoogleCloudStorageBuilder::from_env()
+                    .with_bucket_name(bucket)
                     .with_retry(retry)
-                    .build()
-                    .map_err(refused)?,
+                    .build(),
             ),
-            "az" => Arc::new(
-                object_store::azure::MicrosoftAzureBuilder::from_env()
-                    .with_container_name(&self.bucket)
+            "az" => shared(
+                azure::MicrosoftAzureBuilder::from_env()
+                    .with_container_name(bucket)
                     .with_retry(retry)
-                    .build()
-                    .map_err(refused)?,
+                    .build(),
             ),
             other => {
                 return Err(Error::Usage(format!(
                     "{self}: expected s3://, gs:// or az://, found {other}://"
                 )));
             }
-        };
+        }
+        .map_err(|e| Error::Usage(format!("{self}: cannot set up the store: {}", one_line(e))))?;
         stores.insert(id, store.clone());
         Ok(store)
     }
@@ -393,6 +400,28 @@ impl ObjectUrl {
             .map(str::to_string)
     }
 
+    /// The object's `harl` metadata (by ranged reads) and the condition for replacing
+    /// this very version of it (or for creating it, when it is missing).
+    pub fn state(&self) -> super::TargetState {
+        match Ranged::open(self) {
+            Ok(mut ranged) => {
+                let condition = match ranged.e_tag.clone() {
+                    Some(tag) => Condition::Version(tag),
+                    None => Condition::Any,
+                };
+                super::TargetState {
+                    metadata: super::harl_metadata_of(&mut ranged),
+                    condition,
+                }
+            }
+            Err(Error::Open { .. }) => super::TargetState {
+                metadata: None,
+                condition: Condition::Absent,
+            },
+            Err(_) => super::TargetState::default(),
+        }
+    }
+
     /// The `harl` metadata of a finished labelled object, by ranged reads.
     pub fn harl_metadata(&self) -> Option<BTreeMap<String, String>> {
         let mut ranged = Ranged::open(self).ok()?;
@@ -401,11 +430,14 @@ impl ObjectUrl {
 
     /// Starts writing this key: a single PUT when the object stays under one part, a
     /// multipart upload (started once the first part is full) when it grows past it.
-    pub fn create(&self) -> Result<Upload, Error> {
+    ///
+    /// Under `condition` the write happens only if the target is still as it was
+    /// ([`Condition`]); else it ends in [`Error::Conflict`] and nothing is written.
+    pub fn create(&self, condition: Condition) -> Result<Upload, Error> {
         let store = self.store()?;
         let state = Arc::new(UploadState::default());
         let (tx, rx) = tokio::sync::mpsc::channel(PARTS_IN_FLIGHT);
-        runtime().spawn(drive(store, self.clone(), rx, state.clone()));
+        runtime().spawn(drive(store, self.clone(), condition, rx, state.clone()));
         Ok(Upload {
             tx: Some(tx),
             buf: Vec::with_capacity(HANDOFF_BYTES),
@@ -460,6 +492,8 @@ pub struct Ranged {
     pos: u64,
     /// Where the tail starts, and its bytes.
     tail: (u64, Bytes),
+    /// The version read, when the store tells it.
+    e_tag: Option<String>,
 }
 
 /// Bytes fetched from an object's end when it is opened: the footer and, for most logs,
@@ -479,14 +513,14 @@ impl Ranged {
         let (s, p) = (store.clone(), path.clone());
         let got = runtime().block_on(async move {
             let r = s.get_opts(&p, options).await?;
-            let (size, start) = (r.meta.size, r.range.start);
-            Ok::<_, object_store::Error>((size, start, r.bytes().await?))
+            let (size, start, e_tag) = (r.meta.size, r.range.start, r.meta.e_tag.clone());
+            Ok::<_, object_store::Error>((size, start, e_tag, r.bytes().await?))
         });
-        let (size, tail) = match got {
-            Ok((size, start, bytes)) => (size, (start, bytes)),
+        let (size, tail, e_tag) = match got {
+            Ok((size, start, e_tag, bytes)) => (size, (start, bytes), e_tag),
             Err(e @ object_store::Error::NotFound { .. }) => return Err(url.fail(e)),
             Err(e) => match url.size() {
-                Ok(0) => (0, (0, Bytes::new())),
+                Ok(0) => (0, (0, Bytes::new()), None),
                 Ok(_) => return Err(url.fail(e)),
                 Err(head) => return Err(head),
             },
@@ -497,6 +531,7 @@ impl Ranged {
             size,
             pos: 0,
             tail,
+            e_tag,
         })
     }
 }
@@ -556,6 +591,8 @@ enum Ended {
     Refused(String),
     /// The store failed past its retries: exit 75.
     Failed(String),
+    /// The write's condition no longer held: exit 75, nothing written.
+    Conflict,
 }
 
 impl Ended {
@@ -563,6 +600,8 @@ impl Ended {
         match e {
             // A write finds no object missing, only a bucket.
             object_store::Error::NotFound { .. } => Self::Refused("no such bucket".into()),
+            object_store::Error::AlreadyExists { .. }
+            | object_store::Error::Precondition { .. } => Self::Conflict,
             e if refused(&e) => Self::Refused(one_line(e)),
             other => Self::Failed(one_line(other)),
         }
@@ -572,6 +611,7 @@ impl Ended {
         match self {
             Self::Done => "the upload finished".into(),
             Self::Aborted => "the upload was aborted".into(),
+            Self::Conflict => "written meanwhile by another run".into(),
             Self::Refused(m) | Self::Failed(m) => m.clone(),
         }
     }
@@ -583,6 +623,9 @@ impl Ended {
             Self::Failed(m) => Some(Error::Unavailable {
                 file: name.to_string(),
                 message: m.clone(),
+            }),
+            Self::Conflict => Some(Error::Conflict {
+                file: name.to_string(),
             }),
             Self::Done | Self::Aborted => None,
         }
@@ -622,6 +665,7 @@ impl UploadState {
 async fn drive(
     store: Arc<dyn ObjectStore>,
     url: ObjectUrl,
+    condition: Condition,
     mut rx: tokio::sync::mpsc::Receiver<Msg>,
     state: Arc<UploadState>,
 ) {
@@ -667,11 +711,36 @@ async fn drive(
                 }
                 Some(Msg::Finish) => {
                     let result = match writer {
-                        Some(w) => w.finish().await.map(|_| ()),
-                        None => store
-                            .put(&path, first.drain(..).collect::<PutPayload>())
-                            .await
-                            .map(|_| ()),
+                        Some(w) => match still_holds(&*store, &path, &condition).await {
+                            Ok(true) => w.finish().await.map(|_| ()),
+                            Ok(false) => {
+                                abort(Some(w)).await;
+                                break Ended::Conflict;
+                            }
+                            Err(e) => {
+                                abort(Some(w)).await;
+                                Err(e)
+                            }
+                        },
+                        None => {
+                            let mode = match &condition {
+                                Condition::Any => PutMode::Overwrite,
+                                Condition::Absent => PutMode::Create,
+                                Condition::Version(tag) => PutMode::Update(UpdateVersion {
+                                    e_tag: Some(tag.clone()),
+                                    version: None,
+                                }),
+                            };
+                            let payload = first.drain(..).collect::<PutPayload>();
+                            match store.put_opts(&path, payload.clone(), PutOptions::from(mode)).await {
+                                // Conditions switched off for a store without them
+                                // (AWS_CONDITIONAL_PUT=disabled): write as told.
+                                Err(object_store::Error::NotImplemented { .. }) => {
+                                    store.put(&path, payload).await.map(|_| ())
+                                }
+                                r => r.map(|_| ()),
+                            }
+                        }
                     };
                     break result.map_or_else(Ended::of, |()| Ended::Done);
                 }
@@ -683,6 +752,28 @@ async fn drive(
         }
     };
     state.set(outcome);
+}
+
+/// Whether `condition` still holds for the object at `path` (a HEAD): the check before
+/// a multipart upload is completed, which takes no condition itself.
+async fn still_holds(
+    store: &dyn ObjectStore,
+    path: &Key,
+    condition: &Condition,
+) -> Result<bool, object_store::Error> {
+    if *condition == Condition::Any {
+        return Ok(true);
+    }
+    let found = match store.head(path).await {
+        Ok(meta) => Some(meta.e_tag),
+        Err(object_store::Error::NotFound { .. }) => None,
+        Err(e) => return Err(e),
+    };
+    Ok(match (condition, found) {
+        (Condition::Absent, found) => found.is_none(),
+        (Condition::Version(tag), Some(Some(now))) => *tag == now,
+        _ => false,
+    })
 }
 
 /// A multipart upload as a blocking writer. [`Upload::finish`] completes it; dropping

@@ -15,7 +15,10 @@ loopback, path-style, plain HTTP).
    after the store's retries, one line each; an output to a bucket that does not exist:
    exit 2 (the store refused), one line.
 5. A store that throttles the first requests, then answers: the retries carry the run
-   through (exit 0).
+   through (exit 0). Conditional writes in `harl batch`: an output written by another
+   attempt between the skip check and the write (one PUT, or a multipart upload) is not
+   overwritten and the item is reported skipped; an output that is not harl's (or of
+   another configuration) is replaced.
 6. `harl batch` with the manifest, the inputs (a prefix) and PREFIX in the bucket, in 2
    shards: every log labelled once, each output (under one part) one PUT, a rerun skips all of them (ranged reads of the
    outputs' metadata), `harl batch report` over the bucket; SIGTERM while an output is
@@ -69,11 +72,12 @@ def error_line(r):
 
 class Throttle(http.server.BaseHTTPRequestHandler):
     """503 SlowDown for the first `budget` requests (all, when None), then a proxy to
-    `upstream`."""
+    `upstream`, calling `hook(method, path)` (when set) before it forwards a request."""
 
     budget = None
     upstream = None
     seen = 0
+    hook = None
 
     def log_message(self, *a):
         pass
@@ -90,6 +94,8 @@ class Throttle(http.server.BaseHTTPRequestHandler):
             self.end_headers()
             self.wfile.write(text)
             return
+        if cls.hook:
+            cls.hook(self.command, self.path)
         conn = http.client.HTTPConnection(*cls.upstream)
         conn.request(self.command, self.path, body=body, headers=dict(self.headers))
         r = conn.getresponse()
@@ -98,7 +104,8 @@ class Throttle(http.server.BaseHTTPRequestHandler):
         for k, v in r.getheaders():
             if k.lower() not in ("content-length", "transfer-encoding", "connection", "server", "date"):
                 self.send_header(k, v)
-        self.send_header("Content-Length", str(len(data)))
+        self.send_header("Content-Length", r.getheader("Content-Length", "0") if self.command == "HEAD"
+                         else str(len(data)))
         self.end_headers()
         self.wfile.write(data)
 
@@ -202,6 +209,48 @@ def main():
         r = run(harl, ["label", s3.url("in/big.mcap"), "-o", s3.url("out/t.labelled.mcap"), "--quiet"], slow,
                 timeout=300)
         check(r.returncode == 0, f"throttled, then answering: exit {r.returncode}: {r.stderr[-500:]}")
+
+        # 5b. Conditional writes in `harl batch` (through the same proxy, now only
+        # forwarding): another attempt's output appearing between the skip check and
+        # the write, for a one-PUT output and for a multipart one, is not overwritten
+        # (the item is reported skipped, nothing is pending); a stale output (another
+        # configuration) is replaced.
+        small = os.path.join(tmp, "small.mcap")
+        subprocess.run([harl, "simulate", "-o", small, "--episodes", "1", "--seed", "7"], check=True,
+                       stderr=subprocess.DEVNULL)
+        s3.put(small, "race/in/small.mcap")
+        s3.put(big, "race/in/big.mcap")
+        open(os.path.join(tmp, "race.txt"), "w").write("s3://harl/race/in/\n")
+        other = b"written by another attempt"
+
+        def racer(method, path):
+            for name in ("small", "big"):
+                key = f"race/out/{name}.labelled.mcap"
+                if method == "PUT" and path.startswith(f"/{s3.bucket}/{key}") and key not in raced:
+                    raced.add(key)
+                    s3.client.put_object(Bucket=s3.bucket, Key=key, Body=other)
+
+        raced = set()
+        Throttle.budget, Throttle.hook = 0, racer
+        r = run(harl, ["batch", "--manifest", os.path.join(tmp, "race.txt"), "--out", s3.url("race/out"),
+                       "--threads", "1"], slow, timeout=300)
+        Throttle.hook = None
+        lines = [json.loads(x) for x in r.stdout.splitlines()]
+        check(r.returncode == 0 and sorted(x["status"] for x in lines) == ["skipped", "skipped"]
+              and all("another attempt" in x.get("reason", "") for x in lines),
+              f"race: exit {r.returncode}, {lines}: {r.stderr[-500:]}")
+        for name in ("small", "big"):
+            body = s3.client.get_object(Bucket=s3.bucket, Key=f"race/out/{name}.labelled.mcap")["Body"].read()
+            check(body == other, f"race: {name}'s output was overwritten ({len(body)} bytes)")
+        check(not s3.pending_uploads(), f"race: pending uploads {s3.pending_uploads()}")
+        # The outputs now there are not harl's: the next run replaces them (If-Match).
+        r = run(harl, ["batch", "--manifest", os.path.join(tmp, "race.txt"), "--out", s3.url("race/out"),
+                       "--threads", "1"], slow, timeout=300)
+        statuses = re.findall(r'"status":"(\w+)"', r.stdout)
+        check(r.returncode == 0 and statuses == ["done", "done"], f"stale outputs: {r.stdout} {r.stderr[-300:]}")
+        s3.get("race/out/small.labelled.mcap", os.path.join(tmp, "race-small.mcap"))
+        check(messages(os.path.join(tmp, "race-small.mcap")) == messages_of_label(harl, small, tmp),
+              "stale outputs: the replaced output differs from the log labelled on disk")
         srv.shutdown()
 
         # 6. Batch in the bucket.
@@ -293,7 +342,8 @@ def main():
               f"import from a missing prefix: exit {r.returncode}: {r.stderr}")
 
         print(f"check_s3: {size / 1e6:.1f} MB log through moto (multipart, aborted, missing, refused, throttled), "
-              f"batch of 4 in 2 shards, a SIGTERM mid-upload, watch over a prefix, import a2d2 from the bucket; {len(s3.requests())} requests")
+              f"batch of 4 in 2 shards, a SIGTERM mid-upload, conditional writes, watch over a prefix, "
+              f"import a2d2 from the bucket; {len(s3.requests())} requests")
     for f in FAILS:
         print("FAIL", f)
     sys.exit(1 if FAILS else 0)
