@@ -250,6 +250,8 @@ pub struct Risk {
     pub sigmoid_offset: f64,
     /// Threshold psi: c_t = 1 when P_t > psi.
     pub threshold: f64,
+    /// The motion-aware factors, beyond the paper (off by default).
+    pub motion: crate::risk::Motion,
 }
 
 impl Default for Risk {
@@ -268,6 +270,7 @@ impl Default for Risk {
             sigmoid_gain: 6.0,
             sigmoid_offset: 0.75,
             threshold: 0.75,
+            motion: crate::risk::Motion::default(),
         }
     }
 }
@@ -467,6 +470,9 @@ fn non_negative(key: &'static str, v: f64) -> Result<(), ConfigError> {
 pub enum Preset {
     /// The paper's method with harl's default topics (the default configuration).
     Paper,
+    /// The paper's method with the motion-aware risk factors switched on
+    /// (`[risk.motion]`, README "Motion-aware risk").
+    Motion,
     /// The usual ROS 2 topics and message fields (sensor_msgs Image and CameraInfo,
     /// nav_msgs Odometry, sensor_msgs Imu, std_msgs Float64 and Bool), labels as a ROS 2
     /// message.
@@ -489,6 +495,9 @@ impl Config {
             c.fields.collision = "data".into();
             c.fields.distance = "data".into();
             c.output.label_encoding = crate::label_codec::LabelEncoding::Cdr;
+        }
+        if preset == Preset::Motion {
+            c.risk.motion.enabled = true;
         }
         c
     }
@@ -649,6 +658,32 @@ impl Config {
             ));
         }
         positive("risk.sigmoid_gain", r.sigmoid_gain)?;
+        let mo = &r.motion;
+        for (key, v) in [
+            ("risk.motion.camera_height_m", mo.camera_height_m),
+            ("risk.motion.ahead_m", mo.ahead_m),
+            ("risk.motion.match_gate_m", mo.match_gate_m),
+            ("risk.motion.hidden_speed_mps", mo.hidden_speed_mps),
+        ] {
+            positive(key, v)?;
+        }
+        for (key, v) in [
+            ("risk.motion.horizon_s", mo.horizon_s),
+            ("risk.motion.min_approach_mps", mo.min_approach_mps),
+            ("risk.motion.occluded_crossing_m", mo.occluded_crossing_m),
+            ("risk.motion.memory_margin_s", mo.memory_margin_s),
+            ("risk.motion.memory_max_s", mo.memory_max_s),
+            ("risk.motion.cleared_s", mo.cleared_s),
+        ] {
+            non_negative(key, v)?;
+        }
+        if !mo.road_margin_m.is_finite() {
+            return Err(invalid(
+                "risk.motion.road_margin_m",
+                "must be a finite number",
+                mo.road_margin_m,
+            ));
+        }
         if !r.sigmoid_offset.is_finite() {
             return Err(invalid(
                 "risk.sigmoid_offset",

@@ -529,7 +529,8 @@ fn risk_stage(
                 }
             };
             // The tracker sees every frame with a map, labelled or not.
-            let risk = tracker.update(&map);
+            tracker.set_focal_px(frame.focal_px);
+            let risk = tracker.update_at(&map, t as f64 * 1e-9);
             if write_semantic {
                 let bytes = crate::proto::mono8_image(t, map.size as u32, map.data.to_vec())
                     .encode_to_vec();

@@ -93,6 +93,16 @@ impl ClassGroups {
     pub fn is_vehicle(&self, class: u8) -> bool {
         self.of(class) & VEHICLE != 0
     }
+
+    /// Whether `class` is road surface (the carriageway, crossings among it).
+    pub fn is_road(&self, class: u8) -> bool {
+        self.of(class) & (ROAD | CROSSING) != 0
+    }
+
+    /// Whether `class` is a crossing class.
+    pub fn is_crossing(&self, class: u8) -> bool {
+        self.of(class) & CROSSING != 0
+    }
 }
 
 /// One pedestrian blob.

@@ -3,6 +3,7 @@
 
 use super::blobs::{BlobFinder, ClassGroups};
 use super::factors::{self, Assessment};
+use super::motion::MotionTracker;
 use crate::config::Config;
 use crate::map::ClassMap;
 
@@ -16,6 +17,14 @@ pub struct RiskTracker {
     /// Bit i is m_i; starts empty.
     bank: u64,
     mask: u64,
+    /// The motion-aware factors, when `[risk.motion]` enables them.
+    motion: Option<MotionTracker>,
+    /// The focal length at the map's resolution (for the motion-aware ground model), when
+    /// the log's calibration gave one; else the configuration's camera.
+    focal_px: Option<f64>,
+    camera: crate::config::Camera,
+    /// The time of the last frame given without one, s.
+    clock_s: f64,
 }
 
 impl RiskTracker {
@@ -32,7 +41,21 @@ impl RiskTracker {
             } else {
                 (1u64 << len) - 1
             },
+            motion: config
+                .risk
+                .motion
+                .enabled
+                .then(|| MotionTracker::new(&config.risk.motion)),
+            focal_px: None,
+            camera: config.camera.clone(),
+            clock_s: 0.0,
         }
+    }
+
+    /// Sets the focal length (fy at the map's resolution) the motion-aware factors use
+    /// (the log's calibration, when it has one).
+    pub fn set_focal_px(&mut self, focal_px: f64) {
+        self.focal_px = Some(focal_px);
     }
 
     /// The memory bank, bit i = m_i.
@@ -40,17 +63,46 @@ impl RiskTracker {
         self.bank
     }
 
-    /// Assesses the next frame's map and shifts the memory bank.
+    /// Assesses the next frame's map and shifts the memory bank; frames taken 0.1 s
+    /// apart (the motion-aware factors need times: [`RiskTracker::update_at`]).
     pub fn update(&mut self, map: &ClassMap) -> Assessment {
+        self.clock_s += 0.1;
+        self.update_at(map, self.clock_s)
+    }
+
+    /// Assesses the frame at `t_s` seconds (log time).
+    pub fn update_at(&mut self, map: &ClassMap, t_s: f64) -> Assessment {
         let r = &self.risk;
         let scene = self
             .finder
             .scan(map, &self.groups, r.min_blob_pixels, r.surface_probe_rows);
         let seen = !scene.blobs.is_empty();
         self.bank = ((self.bank << 1) | u64::from(seen)) & self.mask;
-        let pedestrian = factors::pedestrian_factor(&scene.blobs, r);
-        let crossing = factors::crossing_factor(&scene, r);
-        let history = factors::history_factor(self.bank, r.history_lookback, r);
+        let (pedestrian, crossing, history, occluded) = match &mut self.motion {
+            Some(m) => {
+                let f = m.update(
+                    map,
+                    &self.groups,
+                    &scene,
+                    self.focal_px.unwrap_or_else(|| {
+                        crate::distance::focal_at_map(
+                            self.camera.focal_length_px,
+                            self.camera.image_height_px,
+                            map.size,
+                        )
+                    }),
+                    [r.level_none, r.level_low, r.level_medium, r.level_high],
+                    t_s,
+                );
+                (f.pedestrian, f.crossing, f.history, f.occluded)
+            }
+            None => (
+                factors::pedestrian_factor(&scene.blobs, r),
+                factors::crossing_factor(&scene, r),
+                factors::history_factor(self.bank, r.history_lookback, r),
+                factors::occluded(&scene, r),
+            ),
+        };
         let total = pedestrian + crossing + history;
         let probability = factors::probability(total, r);
         Assessment {
@@ -60,7 +112,7 @@ impl RiskTracker {
             total,
             probability,
             unsafe_: probability > r.threshold,
-            occluded: factors::occluded(&scene, r),
+            occluded,
             blobs: scene.blobs,
         }
     }
