@@ -302,40 +302,56 @@ fn walk_dir(dir: &Path, out: &mut Vec<Listed>) -> std::io::Result<()> {
     Ok(())
 }
 
-/// An error of the store itself (refused, throttled, timed out) behind an I/O error, so
-/// that a failed read or write deep in the pipeline still exits 75 (retry).
+/// An error of the store itself behind an I/O error, so that a failed read or write deep
+/// in the pipeline still exits as the store's failure does: 75 when it stayed
+/// unavailable (refused connections, throttling, timeouts past the retries), 2 when it
+/// refused for good (credentials, permissions, no `cloud` feature).
 #[derive(Debug)]
-pub struct StoreFailure(pub String);
+pub struct StoreFailure {
+    /// What the store said.
+    pub message: String,
+    /// It refused for good (exit 2), rather than stayed unavailable (exit 75).
+    pub refused: bool,
+}
+
+impl StoreFailure {
+    /// An I/O error carrying a store that stayed unavailable.
+    pub fn unavailable(message: String) -> std::io::Error {
+        std::io::Error::other(Self {
+            message,
+            refused: false,
+        })
+    }
+
+    /// An I/O error carrying a store that refused.
+    pub fn refused(message: String) -> std::io::Error {
+        std::io::Error::other(Self {
+            message,
+            refused: true,
+        })
+    }
+}
 
 impl std::fmt::Display for StoreFailure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
+        f.write_str(&self.message)
     }
 }
 
 impl std::error::Error for StoreFailure {}
 
-/// The store refused for good (credentials, permissions, no `cloud` feature) behind an
-/// I/O error: a configuration error (exit 2).
-#[derive(Debug)]
-pub struct StoreRefused(pub String);
-
-impl std::fmt::Display for StoreRefused {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
+fn store_failure(e: &std::io::Error) -> Option<&StoreFailure> {
+    e.get_ref()?.downcast_ref::<StoreFailure>()
 }
 
-impl std::error::Error for StoreRefused {}
-
-/// Whether `e` carries a [`StoreRefused`].
-pub fn is_store_refusal(e: &std::io::Error) -> bool {
-    e.get_ref().is_some_and(|inner| inner.is::<StoreRefused>())
-}
-
-/// Whether `e` carries a [`StoreFailure`].
+/// Whether `e` carries a store that stayed unavailable.
 pub fn is_store_failure(e: &std::io::Error) -> bool {
-    e.get_ref().is_some_and(|inner| inner.is::<StoreFailure>())
+    store_failure(e).is_some_and(|f| !f.refused)
+}
+
+/// Whether `e` carries a store that refused.
+pub fn is_store_refusal(e: &std::io::Error) -> bool {
+    store_failure(e).is_some_and(|f| f.refused)
 }
 
 #[cfg(test)]

@@ -469,7 +469,7 @@ impl Read for ObjectReader {
             match self.rx.blocking_recv() {
                 Some(Ok(piece)) => self.current = piece,
                 Some(Err(message)) => {
-                    return Err(std::io::Error::other(StoreFailure(message)));
+                    return Err(StoreFailure::unavailable(message));
                 }
                 None => return Ok(0),
             }
@@ -555,7 +555,7 @@ impl Read for Ranged {
         let range = self.pos..end;
         let bytes = runtime()
             .block_on(async move { store.get_range(&path, range).await })
-            .map_err(|e| std::io::Error::other(StoreFailure(one_line(e))))?;
+            .map_err(|e| StoreFailure::unavailable(one_line(e)))?;
         let n = bytes.len().min(buf.len());
         buf[..n].copy_from_slice(&bytes[..n]);
         self.pos += n as u64;
@@ -828,7 +828,7 @@ impl Upload {
                 .state
                 .wait(ABORT_WAIT)
                 .map_or_else(|| "the upload stopped".into(), |e| e.message());
-            Err(std::io::Error::other(StoreFailure(why)))
+            Err(StoreFailure::unavailable(why))
         }
     }
 

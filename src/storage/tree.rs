@@ -4,20 +4,20 @@
 //! Paths stay `Path`s (`s3://BUCKET/KEY` joins, takes parents and file names as a path
 //! does) and each call decides by its path which side serves it. Errors are I/O errors,
 //! so that readers keep one error path: a missing object is `NotFound`; a store that
-//! stayed unavailable carries [`StoreFailure`] (exit 75), one that refused (credentials,
-//! permissions, no cloud feature) [`StoreRefused`] (exit 2).
+//! stayed unavailable or refused (credentials, permissions, no cloud feature) carries a
+//! [`StoreFailure`] (exit 75 or 2).
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use super::{Location, StoreFailure, StoreRefused};
+use super::{Location, StoreFailure};
 use crate::error::Error;
 
 fn io(e: Error) -> std::io::Error {
     match e {
         Error::Open { source, .. } => source,
-        Error::Usage(m) => std::io::Error::other(StoreRefused(m)),
-        Error::Unavailable { message, .. } => std::io::Error::other(StoreFailure(message)),
+        Error::Usage(m) => StoreFailure::refused(m),
+        Error::Unavailable { message, .. } => StoreFailure::unavailable(message),
         other => std::io::Error::other(other.to_string()),
     }
 }
