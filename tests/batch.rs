@@ -201,13 +201,16 @@ fn a_stopped_shard_leaves_nothing_and_its_rerun_finishes() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Wait for the small item to be done and the big one to be under way.
+    // Wait for the small item to be done (committed: its output is in place; the commit
+    // runs beside the next item's labelling) and the big one to be under way.
     let temp = out.join(format!(".big.labelled.mcap.harl-{}.tmp", child.id()));
+    let done = out.join("a.labelled.mcap");
     let t0 = std::time::Instant::now();
-    while !temp.exists() && t0.elapsed().as_secs() < 60 {
+    while !(temp.exists() && done.exists()) && t0.elapsed().as_secs() < 60 {
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
     assert!(temp.exists(), "the big item never started");
+    assert!(done.exists(), "the small item was never committed");
     Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()
