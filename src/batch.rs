@@ -234,7 +234,8 @@ struct Labelled {
 /// bad items are in the report, and the caller exits 3 when there are any.
 ///
 /// Three threads share the work: one reads ahead (the next item's skip check and
-/// opening: for an object HEAD, the ranged summary reads, the body's first bytes), this
+/// opening: for an object, the tail of the output and of the input, the body's first
+/// bytes), this
 /// one labels, and one commits the item labelled last (a rename, or an object's PUT or
 /// last parts and completion) while the next is labelled, so a store's round trips do
 /// not add up item after item. At most one item waits at each hand-over.
@@ -347,19 +348,12 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
                 };
                 let started = Instant::now();
                 let result = opened.and_then(|stream| {
-                    let options = LabelOptions {
-                        config: o.config.clone(),
-                        sidecar: false,
-                        recover: false,
-                        input_name: name.clone(),
-                        summary: None,
-                        source: o.source.clone(),
-                        write_semantic: false,
-                        annotate: false,
-                        metadata: BTreeMap::new(),
-                        write_options: crate::mcap_io::write_options(&o.config.output, o.threads),
-                        allow_empty: false,
-                    };
+                    let options = LabelOptions::plain(
+                        o.config.clone(),
+                        o.source.clone(),
+                        name.clone(),
+                        crate::mcap_io::write_options(&o.config.output, o.threads),
+                    );
                     let (out, sink) =
                         crate::files::Output::create_if(&output.to_string(), condition)?;
                     hold(item, out.pending());

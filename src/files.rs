@@ -332,13 +332,13 @@ impl Output {
                 w.into_inner().flush().map_err(|e| fail(e.to_string()))
             }
             #[cfg(feature = "cloud")]
-            (Target::Object(_), Sink::Object(w)) => {
+            (Target::Object(h), Sink::Object(w)) => {
                 let upload = w.into_inner().into_inner().map_err(|e| {
-                    let why = e.error().to_string();
-                    Error::Unavailable {
-                        file: self.name.clone(),
-                        message: why,
-                    }
+                    h.store_failure(&self.name)
+                        .unwrap_or_else(|| Error::Unavailable {
+                            file: self.name.clone(),
+                            message: e.error().to_string(),
+                        })
                 })?;
                 upload.finish()
             }

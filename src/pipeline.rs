@@ -78,6 +78,32 @@ pub struct LabelOptions {
     pub allow_empty: bool,
 }
 
+impl LabelOptions {
+    /// A plain run of `config` on the input named `input_name`: the whole log copied
+    /// with harl's label channel, nothing else written, no recovery, an empty result an
+    /// error (what `harl batch`, `harl watch` and `harl serve` start from).
+    pub fn plain(
+        config: Config,
+        source: Source,
+        input_name: String,
+        write_options: mcap::WriteOptions,
+    ) -> Self {
+        Self {
+            config,
+            sidecar: false,
+            recover: false,
+            input_name,
+            summary: None,
+            source,
+            write_semantic: false,
+            annotate: false,
+            metadata: BTreeMap::new(),
+            write_options,
+            allow_empty: false,
+        }
+    }
+}
+
 /// What a run did.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Report {

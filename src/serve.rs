@@ -14,7 +14,6 @@
 //! SIGTERM or SIGINT stops accepting, lets in-flight requests finish within the drain
 //! deadline, then exits.
 
-use std::collections::BTreeMap;
 use std::io::{Read, Write};
 use std::net::SocketAddr;
 use std::pin::Pin;
@@ -508,17 +507,9 @@ async fn label(
     let config = s.config.clone();
     let write_options = crate::mcap_io::write_options(&config.output, 1).disable_seeking(true);
     let options = LabelOptions {
-        config,
         sidecar: q.sidecar,
-        recover: false,
-        input_name: name.clone(),
-        summary: None,
-        source,
-        write_semantic: false,
         annotate: q.annotate,
-        metadata: BTreeMap::new(),
-        write_options,
-        allow_empty: false,
+        ..LabelOptions::plain(config, source, name.clone(), write_options)
     };
     let thread_state = s.clone();
     let spawned = std::thread::Builder::new()

@@ -154,19 +154,12 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
             }
             let started = Instant::now();
             let result = crate::files::open_input(&path.to_string()).and_then(|input| {
-                let options = LabelOptions {
-                    config: config.clone(),
-                    sidecar: false,
-                    recover: false,
-                    input_name: name.clone(),
-                    summary: None,
-                    source: source.clone(),
-                    write_semantic: false,
-                    annotate: false,
-                    metadata: BTreeMap::new(),
-                    write_options: crate::mcap_io::write_options(&config.output, threads),
-                    allow_empty: false,
-                };
+                let options = LabelOptions::plain(
+                    config.clone(),
+                    source.clone(),
+                    name.clone(),
+                    crate::mcap_io::write_options(&config.output, threads),
+                );
                 crate::files::label_paths(input, &output.to_string(), options, Arc::new(Quiet))
             });
             let seconds = started.elapsed().as_secs_f64();

@@ -291,3 +291,33 @@ fn manifest_errors_exit_2_before_any_work() {
     assert_eq!(run.status.code(), Some(2), "{}", stderr(&run));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_listed_folder_takes_linked_logs_and_skips_dangling_links() {
+    let dir = scratch("batch-links");
+    let store = dir.join("store");
+    let listed = dir.join("listed");
+    std::fs::create_dir_all(&store).unwrap();
+    std::fs::create_dir_all(&listed).unwrap();
+    sim(&store.join("real.mcap"), 3);
+    std::os::unix::fs::symlink(store.join("real.mcap"), listed.join("linked.mcap")).unwrap();
+    std::os::unix::fs::symlink(store.join("gone.mcap"), listed.join("dangling.mcap")).unwrap();
+    let m = dir.join("m.txt");
+    std::fs::write(&m, format!("{}/\n", listed.display())).unwrap();
+    let out = dir.join("out");
+    let run = run_ok(&[
+        "batch",
+        "--manifest",
+        m.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let lines = String::from_utf8(run.stdout).unwrap();
+    assert_eq!(lines.lines().count(), 1, "{lines}");
+    assert!(
+        lines.contains("linked.mcap") && lines.contains("\"status\":\"done\""),
+        "{lines}"
+    );
+    assert_eq!(listing(&out), ["_reports", "linked.labelled.mcap"]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

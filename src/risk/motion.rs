@@ -138,20 +138,19 @@ fn class_at(map: &ClassMap, x: usize, y: usize) -> u8 {
 fn place(map: &ClassMap, groups: &ClassGroups, g: &Ground, b: &Blob, gap: u32) -> Option<Placed> {
     let n = map.size;
     let (left, right, bottom) = (b.left as usize, b.right as usize, b.bottom as usize);
-    let mid = (left + right) / 2;
-    let near_vehicle = |x0: usize, x1: usize, y0: usize, y1: usize| {
-        let gap = gap as usize;
-        let (x0, x1) = (x0.saturating_sub(gap), (x1 + gap).min(n - 1));
-        let (y0, y1) = (y0.saturating_sub(gap), (y1 + gap).min(n - 1));
-        (y0..=y1).any(|y| (x0..=x1).any(|x| groups.is_vehicle(class_at(map, x, y))))
-    };
-    // Cut by the image's side: its feet are judged at the edge column.
+    // A blob cut by the image's side has its feet judged at the edge column.
     let mid = if left == 0 {
         0
     } else if right + 1 >= n {
         n - 1
     } else {
-        mid
+        (left + right) / 2
+    };
+    let near_vehicle = |x0: usize, x1: usize, y0: usize, y1: usize| {
+        let gap = gap as usize;
+        let (x0, x1) = (x0.saturating_sub(gap), (x1 + gap).min(n - 1));
+        let (y0, y1) = (y0.saturating_sub(gap), (y1 + gap).min(n - 1));
+        (y0..=y1).any(|y| (x0..=x1).any(|x| groups.is_vehicle(class_at(map, x, y))))
     };
     let by_vehicle = near_vehicle(left, right, b.top as usize, bottom);
     if b.at_bottom_edge || bottom + 1 >= n {
@@ -412,10 +411,9 @@ impl MotionTracker {
             if p.ahead_m > m.ahead_m {
                 continue;
             }
-            let on_road = on_road_now;
             let heading_in = approach >= m.min_approach_mps
                 && p.off_road_m - m.road_margin_m <= approach * m.horizon_s;
-            if on_road || heading_in {
+            if on_road_now || heading_in {
                 pedestrian = high;
             }
         }

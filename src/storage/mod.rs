@@ -223,10 +223,8 @@ impl Location {
                 u.list()?
                     .into_iter()
                     .filter(|o| {
-                        o.key()
-                            .strip_prefix(u.key().trim_end_matches('/'))
-                            .and_then(|rest| rest.strip_prefix('/'))
-                            .is_some_and(|name| !name.contains('/') && keep(name))
+                        o.relative_to(u)
+                            .is_some_and(|name| !name.contains('/') && keep(&name))
                     })
                     .map(Self::Object),
             ),
@@ -280,12 +278,17 @@ pub struct Listed {
     pub modified: SystemTime,
 }
 
-/// The candidate logs under `dir`, recursively (hidden folders skipped).
+/// The candidate logs under `dir`, recursively (hidden folders skipped; symbolic links
+/// followed; an entry gone between the listing and its look-up, such as a temporary
+/// file renamed, left out).
 fn walk_dir(dir: &Path, out: &mut Vec<Listed>) -> std::io::Result<()> {
     for entry in std::fs::read_dir(dir)? {
-        let entry = entry?;
-        let path = entry.path();
-        let meta = entry.metadata()?;
+        let path = entry?.path();
+        let meta = match std::fs::metadata(&path) {
+            Ok(meta) => meta,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(e),
+        };
         let hidden = path
             .file_name()
             .is_some_and(|n| n.to_string_lossy().starts_with('.'));

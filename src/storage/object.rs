@@ -279,12 +279,7 @@ impl ObjectUrl {
 
     /// The whole of a small object.
     pub fn read_to_string(&self) -> Result<String, Error> {
-        let store = self.store()?;
-        let path = self.path();
-        let bytes = runtime()
-            .block_on(async move { store.get(&path).await?.bytes().await })
-            .map_err(|e| self.fail(e))?;
-        String::from_utf8(bytes.to_vec()).map_err(|_| Error::Invalid {
+        String::from_utf8(self.read_bytes()?).map_err(|_| Error::Invalid {
             file: self.to_string(),
             what: "expected UTF-8 text, found other bytes".into(),
         })
@@ -437,7 +432,7 @@ impl ObjectUrl {
         let store = self.store()?;
         let state = Arc::new(UploadState::default());
         let (tx, rx) = tokio::sync::mpsc::channel(PARTS_IN_FLIGHT);
-        runtime().spawn(drive(store, self.clone(), condition, rx, state.clone()));
+        runtime().spawn(drive(store, self.path(), condition, rx, state.clone()));
         Ok(Upload {
             tx: Some(tx),
             buf: Vec::with_capacity(HANDOFF_BYTES),
@@ -664,12 +659,11 @@ impl UploadState {
 /// is completed on [`Msg::Finish`] or aborted on a stop or a dropped sender.
 async fn drive(
     store: Arc<dyn ObjectStore>,
-    url: ObjectUrl,
+    path: Key,
     condition: Condition,
     mut rx: tokio::sync::mpsc::Receiver<Msg>,
     state: Arc<UploadState>,
 ) {
-    let path = url.path();
     let mut first: Vec<Bytes> = Vec::new();
     let mut gathered = 0usize;
     let mut writer: Option<WriteMultipart> = None;
@@ -839,13 +833,13 @@ impl Upload {
             file: name.clone(),
             message,
         };
-        self.hand_off().map_err(|e| fail(one_line(e)))?;
-        let tx = self
-            .tx
-            .take()
-            .ok_or_else(|| fail("already finished".into()))?;
-        // A send that fails finds the task ended; its outcome says why.
-        let _ = tx.blocking_send(Msg::Finish);
+        // A hand-off or a send that fails finds the task ended; its outcome says why
+        // (refused, unavailable, a failed condition).
+        if self.hand_off().is_ok()
+            && let Some(tx) = self.tx.take()
+        {
+            let _ = tx.blocking_send(Msg::Finish);
+        }
         match self.state.wait(Duration::from_secs(24 * 3600)) {
             Some(Ended::Done) => Ok(()),
             Some(e) => Err(e.error(&name).unwrap_or_else(|| fail(e.message()))),
