@@ -189,22 +189,22 @@ fn cosine(lr: f64, step: u64, steps: u64) -> f64 {
     lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
 }
 
-fn save_module<M: Module>(m: &M, path: &Path) -> Result<(), String> {
+pub(crate) fn save_module<M: Module>(m: &M, path: &Path) -> Result<(), String> {
     m.clone()
         .save_file(path)
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 
-fn load_module<M: Module>(m: M, path: &Path) -> Result<M, String> {
+pub(crate) fn load_module<M: Module>(m: M, path: &Path) -> Result<M, String> {
     m.try_load_file(path)
         .map_err(|e| format!("{}: {e}", path.display()))
 }
 
-fn load_optimizer(o: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer, String> {
+pub(crate) fn load_optimizer(o: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer, String> {
     o.load(path).map_err(|e| format!("{}: {e}", path.display()))
 }
 
-fn save_optimizer(o: &ModuleOptimizer, path: &Path) -> Result<(), String> {
+pub(crate) fn save_optimizer(o: &ModuleOptimizer, path: &Path) -> Result<(), String> {
     o.save(path).map_err(|e| format!("{}: {e}", path.display()))
 }
 

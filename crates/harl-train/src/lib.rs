@@ -22,3 +22,4 @@ pub mod nets;
 pub mod onnx;
 pub mod ope;
 pub mod pretrain;
+pub mod segment;

@@ -33,10 +33,11 @@ use burn::nn::conv::Conv2d;
 use crate::encoder::{AutoEncoder, EncoderConfig};
 use crate::nets::values;
 
-/// A graph under construction.
+/// A graph under construction (the encoder's here, the UNet's in
+/// [`crate::segment::export`]).
 #[derive(Default)]
-struct Graph {
-    nodes: Vec<NodeProto>,
+pub(crate) struct Graph {
+    pub(crate) nodes: Vec<NodeProto>,
     initializers: Vec<TensorProto>,
     count: usize,
 }
@@ -50,7 +51,7 @@ fn ints(name: &str, v: &[i64]) -> AttributeProto {
     }
 }
 
-fn value_info(name: &str, dims: &[Option<i64>]) -> ValueInfoProto {
+pub(crate) fn value_info(name: &str, dims: &[Option<i64>]) -> ValueInfoProto {
     let dim = dims
         .iter()
         .map(|d| Dimension {
@@ -75,7 +76,7 @@ fn value_info(name: &str, dims: &[Option<i64>]) -> ValueInfoProto {
 }
 
 impl Graph {
-    fn constant(&mut self, dims: &[usize], data: Vec<f32>) -> String {
+    pub(crate) fn constant(&mut self, dims: &[usize], data: Vec<f32>) -> String {
         self.count += 1;
         let name = format!("w{}", self.count);
         self.initializers.push(TensorProto {
@@ -88,7 +89,12 @@ impl Graph {
         name
     }
 
-    fn node(&mut self, op: &str, inputs: &[&str], attribute: Vec<AttributeProto>) -> String {
+    pub(crate) fn node(
+        &mut self,
+        op: &str,
+        inputs: &[&str],
+        attribute: Vec<AttributeProto>,
+    ) -> String {
         self.count += 1;
         let out = format!("t{}", self.count);
         self.nodes.push(NodeProto {
@@ -103,7 +109,7 @@ impl Graph {
     }
 
     /// A convolution with its batch norm folded in (or its own bias).
-    fn conv(&mut self, x: &str, conv: &Conv2d, bn: Option<&BatchNorm>) -> String {
+    pub(crate) fn conv(&mut self, x: &str, conv: &Conv2d, bn: Option<&BatchNorm>) -> String {
         let [o, i, kh, kw] = conv.weight.val().dims();
         let mut w = values(conv.weight.val());
         let mut b = match &conv.bias {
@@ -128,6 +134,7 @@ impl Graph {
         let bn_ = self.constant(&[o], b);
         let [sh, sw] = conv.stride;
         let (ph, pw) = (kh as i64 / 2, kw as i64 / 2);
+        debug_assert!(kh % 2 == 1 && kw % 2 == 1, "odd kernels, padded by half");
         self.node(
             "Conv",
             &[x, &wn, &bn_],
@@ -139,7 +146,7 @@ impl Graph {
         )
     }
 
-    fn max_pool(&mut self, x: &str, k: usize, stride: usize, pad: usize) -> String {
+    pub(crate) fn max_pool(&mut self, x: &str, k: usize, stride: usize, pad: usize) -> String {
         let (k, s, p) = (k as i64, stride as i64, pad as i64);
         self.node(
             "MaxPool",
@@ -150,6 +157,74 @@ impl Graph {
                 ints("pads", &[p, p, p, p]),
             ],
         )
+    }
+}
+
+impl Graph {
+    /// Nearest-neighbour upsampling by 2 on both spatial axes.
+    pub(crate) fn upsample2(&mut self, x: &str) -> String {
+        let scales = self.constant(&[4], vec![1.0, 1.0, 2.0, 2.0]);
+        let mode = AttributeProto {
+            name: "mode".into(),
+            r#type: AttributeType::String as i32,
+            s: b"nearest".to_vec(),
+            ..Default::default()
+        };
+        self.node("Resize", &[x, "", &scales], vec![mode])
+    }
+
+    /// `a` and `b` joined along the channels.
+    pub(crate) fn concat(&mut self, a: &str, b: &str) -> String {
+        let axis = AttributeProto {
+            name: "axis".into(),
+            r#type: AttributeType::Int as i32,
+            i: 1,
+            ..Default::default()
+        };
+        self.node("Concat", &[a, b], vec![axis])
+    }
+
+    /// The finished model as ONNX bytes (opset 13), `from` renamed to the output.
+    pub(crate) fn finish(
+        mut self,
+        name: &str,
+        inputs: Vec<ValueInfoProto>,
+        outputs: Vec<(String, ValueInfoProto)>,
+        metadata: Vec<(String, String)>,
+    ) -> Vec<u8> {
+        for (from, info) in &outputs {
+            self.nodes.push(NodeProto {
+                name: format!("out_{}", info.name),
+                op_type: "Identity".into(),
+                input: vec![from.clone()],
+                output: vec![info.name.clone()],
+                ..Default::default()
+            });
+        }
+        let graph = GraphProto {
+            name: name.into(),
+            node: self.nodes,
+            initializer: self.initializers,
+            input: inputs,
+            output: outputs.into_iter().map(|(_, info)| info).collect(),
+            ..Default::default()
+        };
+        ModelProto {
+            ir_version: 7,
+            opset_import: vec![OperatorSetIdProto {
+                domain: String::new(),
+                version: 13,
+            }],
+            producer_name: "harl-train".into(),
+            producer_version: env!("CARGO_PKG_VERSION").into(),
+            graph: Some(graph),
+            metadata_props: metadata
+                .into_iter()
+                .map(|(key, value)| tract_onnx::pb::StringStringEntryProto { key, value })
+                .collect(),
+            ..Default::default()
+        }
+        .encode_to_vec()
     }
 }
 
@@ -174,46 +249,20 @@ pub fn export(model: &AutoEncoder, c: &EncoderConfig) -> Vec<u8> {
     let code = g.max_pool(&r, k, k, 0);
     let k = c.grid / c.feature_grid;
     let code = g.max_pool(&code, k, k, 0);
-    let outputs = [(code, "code", c.code_channels, c.feature_grid)];
-    for (from, to, _, _) in &outputs {
-        g.nodes.push(NodeProto {
-            name: format!("out_{to}"),
-            op_type: "Identity".into(),
-            input: vec![from.clone()],
-            output: vec![to.to_string()],
-            ..Default::default()
-        });
-    }
     let (s, cube) = (c.input as i64, c.cube() as i64);
-    let graph = GraphProto {
-        name: "harl_encoder".into(),
-        node: g.nodes,
-        initializer: g.initializers,
-        input: vec![
+    let (ch, side) = (c.code_channels as i64, c.feature_grid as i64);
+    g.finish(
+        "harl_encoder",
+        vec![
             value_info("image", &[None, Some(1), Some(s), Some(s)]),
             value_info("gain", &[None, Some(1), Some(cube), Some(cube)]),
         ],
-        output: outputs
-            .iter()
-            .map(|(_, name, ch, side)| {
-                let (ch, side) = (*ch as i64, *side as i64);
-                value_info(name, &[None, Some(ch), Some(side), Some(side)])
-            })
-            .collect(),
-        ..Default::default()
-    };
-    ModelProto {
-        ir_version: 7,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 13,
-        }],
-        producer_name: "harl-train".into(),
-        producer_version: env!("CARGO_PKG_VERSION").into(),
-        graph: Some(graph),
-        ..Default::default()
-    }
-    .encode_to_vec()
+        vec![(
+            code,
+            value_info("code", &[None, Some(ch), Some(side), Some(side)]),
+        )],
+        Vec::new(),
+    )
 }
 
 /// The exported graph, optimised by tract for one frame a run.

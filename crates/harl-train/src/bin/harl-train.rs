@@ -14,6 +14,8 @@ use harl_train::fit::{self, FitOptions, Prepared};
 use harl_train::history::History;
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
+use harl_train::segment::augment::Augment;
+use harl_train::segment::train::{self as segment, Progress, SegmentOptions};
 
 #[derive(Parser)]
 #[command(
@@ -40,6 +42,61 @@ enum Command {
         /// Print the counts as JSON.
         #[arg(long)]
         json: bool,
+    },
+    /// Train the ResNet18-UNet on the logs' ground-truth maps and export it to ONNX.
+    Segment {
+        /// Logs with camera frames and ground-truth maps (labelled or not).
+        #[arg(long, required = true, num_args = 1..)]
+        data: Vec<PathBuf>,
+        /// The model to write (harl's model contract); the run's files go to
+        /// UNET.train/ beside it.
+        #[arg(long)]
+        out: PathBuf,
+        /// Scale of every channel count (1.0: the paper's network, 14.3 M parameters).
+        #[arg(long, default_value_t = SegmentOptions::default().width)]
+        width: f64,
+        /// The fewest channels of a decoder block (0: scaled with --width alone).
+        #[arg(long, default_value_t = SegmentOptions::default().decoder_min)]
+        decoder_min: usize,
+        /// Gradient steps.
+        #[arg(long, default_value_t = SegmentOptions::default().steps)]
+        steps: u64,
+        /// Frames per step.
+        #[arg(long, default_value_t = SegmentOptions::default().batch_size)]
+        batch_size: usize,
+        /// Adam's initial learning rate (divided by 10 after each third of the run).
+        #[arg(long, default_value_t = SegmentOptions::default().learning_rate)]
+        learning_rate: f64,
+        /// Weight of the Dice loss beside the cross-entropy.
+        #[arg(long, default_value_t = SegmentOptions::default().dice_weight)]
+        dice_weight: f64,
+        /// Train without augmentation (brightness, contrast, shifts).
+        #[arg(long)]
+        no_augment: bool,
+        /// Share of episodes held out for validation.
+        #[arg(long, default_value_t = SegmentOptions::default().heldout)]
+        heldout: f64,
+        /// Most validation frames (spread evenly over the held-out episodes).
+        #[arg(long, default_value_t = SegmentOptions::default().val_frames)]
+        val_frames: usize,
+        /// A validation every this many steps.
+        #[arg(long, default_value_t = SegmentOptions::default().val_every)]
+        val_every: u64,
+        /// A checkpoint every this many steps.
+        #[arg(long, default_value_t = SegmentOptions::default().checkpoint_every)]
+        checkpoint_every: u64,
+        /// Frames the shuffle buffer holds.
+        #[arg(long, default_value_t = SegmentOptions::default().buffer)]
+        buffer: usize,
+        /// Seed of the weights, the split, the sampling and the augmentation.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// harl's configuration (topics, class count, preprocessing); default: harl's.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Continue the run beside --out from its last checkpoint.
+        #[arg(long)]
+        resume: bool,
     },
     /// Pretrain the frame encoder as an autoencoder on the logs' frames.
     Encoder {
@@ -209,6 +266,67 @@ fn dataset_options(gap_s: f64) -> Result<DatasetOptions, Failure> {
         gap_s,
         ..DatasetOptions::default()
     })
+}
+
+fn segment_cmd(
+    data: &[PathBuf],
+    config: Option<&Path>,
+    options: &SegmentOptions,
+) -> Result<(), Failure> {
+    let config = match config {
+        Some(path) => harl::Config::from_file(path).map_err(|e| (e.to_string(), 2))?,
+        None => harl::Config::default(),
+    };
+    let bar = bar(options.steps, "steps");
+    bar.set_message("reading");
+    let summary = segment::train(data, &config, options, &mut |p| {
+        match p {
+            Progress::Reading => bar.set_message("counting frames, decoding validation frames"),
+            Progress::Filling(n) => bar.set_message(format!("shuffle buffer {n}")),
+            Progress::Step(s, _) => {
+                if s == 1 || s % 10 == 0 {
+                    bar.set_message("UNet");
+                }
+                bar.set_position(s)
+            }
+            Progress::Validating => bar.set_message("validating"),
+        }
+        std::ops::ControlFlow::Continue(())
+    })
+    .map_err(|e| (e.to_string(), e.exit_code()))?;
+    bar.finish_and_clear();
+    let scores = summary.validation.as_ref().map_or_else(
+        || "no held-out episode to validate on".to_string(),
+        |v| {
+            let iou = |name: &str| {
+                v["iou"][name]
+                    .as_f64()
+                    .map_or_else(|| "-".into(), |x| format!("{x:.3}"))
+            };
+            format!(
+                "held-out mean IoU {:.3} (Pedestrian {}, Road {}, ZebraCrossing {}), pixel accuracy {:.3}",
+                v["mean_iou"].as_f64().unwrap_or(f64::NAN),
+                iou("Pedestrian"),
+                iou("Road"),
+                iou("ZebraCrossing"),
+                v["pixel_accuracy"].as_f64().unwrap_or(f64::NAN)
+            )
+        },
+    );
+    println!(
+        "harl-train: UNet in {} ({} parameters, width {}): {} steps on {} frames of {} episodes, {:.1} frames/s, loss {:.3} -> {:.3}; {}",
+        summary.out,
+        summary.parameters,
+        summary.unet.width,
+        summary.steps,
+        summary.frames - summary.heldout_frames,
+        summary.episodes - summary.heldout_episodes,
+        summary.frames_per_s,
+        summary.first_loss,
+        summary.last_loss,
+        scores
+    );
+    Ok(())
 }
 
 fn encoder_cmd(data: &[PathBuf], options: &PretrainOptions, gap_s: f64) -> Result<(), Failure> {
@@ -452,6 +570,49 @@ fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dataset { data, gap_s, json } => dataset(&data, gap_s, json),
+        Command::Segment {
+            data,
+            out,
+            width,
+            decoder_min,
+            steps,
+            batch_size,
+            learning_rate,
+            dice_weight,
+            no_augment,
+            heldout,
+            val_frames,
+            val_every,
+            checkpoint_every,
+            buffer,
+            seed,
+            config,
+            resume,
+        } => {
+            let options = SegmentOptions {
+                width,
+                decoder_min,
+                steps,
+                batch_size,
+                learning_rate,
+                dice_weight,
+                seed,
+                buffer,
+                augment: if no_augment {
+                    Augment::OFF
+                } else {
+                    Augment::default()
+                },
+                heldout,
+                val_frames,
+                val_every,
+                checkpoint_every,
+                resume,
+                out,
+                ..SegmentOptions::default()
+            };
+            segment_cmd(&data, config.as_deref(), &options)
+        }
         Command::Encoder {
             data,
             out,

@@ -1,0 +1,123 @@
+#!/usr/bin/env python3
+"""How well a trained UNet labels, against the log's own ground truth.
+
+    python3 tools/model_agreement.py --truth GT.mcap --model MODEL.mcap [--truth ... --model ...] [--json FILE]
+
+GT.mcap: `harl label LOG` (ground-truth maps); MODEL.mcap: `harl label LOG --model UNET.onnx
+--prefer-model --write-semantic` of the same LOG. Pairs are given in order. Prints, pooled
+over all pairs and per pair:
+- per-class IoU of the model's maps (/harl/semantic) against the log's maps
+  (/camera/semantic), for pedestrian, road, sidewalk, zebra crossing and vehicle (car,
+  truck, bus) and the mean over the classes present in the truth;
+- label agreement: share of frames with the same unsafe flag, recall of the ground
+  truth's unsafe frames, mean absolute reward difference.
+Reads with the public mcap reader; needs mcap, mcap-protobuf-support and numpy.
+"""
+
+import argparse
+import json
+import sys
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+NAMES = {1: "Road", 2: "Sidewalk", 12: "Pedestrian", 14: "Car", 15: "Truck", 16: "Bus", 27: "ZebraCrossing"}
+CLASSES = 28
+
+
+def messages(path, topics):
+    factory = DecoderFactory()
+    with open(path, "rb") as f:
+        for _, channel, message, decoded in make_reader(f, decoder_factories=[factory]).iter_decoded_messages(topics=topics):
+            yield channel.topic, message.log_time, decoded
+
+
+def labels(path):
+    return {t: (m.unsafe, m.reward) for _, t, m in messages(path, ["/harl/reward"])}
+
+
+def maps(path, topic):
+    for _, t, m in messages(path, [topic]):
+        if m.encoding != "mono8":
+            sys.exit(f"{path}: {topic} at log_time {t}: expected mono8, found {m.encoding}")
+        yield t, np.frombuffer(m.data, np.uint8).reshape(m.height, m.step)[:, : m.width]
+
+
+def confusion(truth_log, model_log):
+    truth = dict(maps(truth_log, "/camera/semantic"))
+    c = np.zeros((CLASSES, CLASSES), np.int64)
+    frames = 0
+    for t, predicted in maps(model_log, "/harl/semantic"):
+        gt = truth.get(t)
+        if gt is None:
+            continue
+        if gt.shape != predicted.shape:
+            ys = np.arange(predicted.shape[0]) * gt.shape[0] // predicted.shape[0]
+            xs = np.arange(predicted.shape[1]) * gt.shape[1] // predicted.shape[1]
+            gt = gt[ys][:, xs]
+        c += np.bincount(gt.astype(np.int64).ravel() * CLASSES + predicted.ravel(), minlength=CLASSES * CLASSES).reshape(CLASSES, CLASSES)
+        frames += 1
+    return c, frames
+
+
+def scores(c):
+    tp = np.diag(c).astype(float)
+    union = c.sum(0) + c.sum(1) - tp
+    present = c.sum(1) > 0
+    iou = np.where(union > 0, tp / np.maximum(union, 1), np.nan)
+    out = {name: (None if np.isnan(iou[k]) or not present[k] else float(iou[k])) for k, name in NAMES.items()}
+    out["mean_present"] = float(np.nanmean(iou[present])) if present.any() else None
+    out["pixel_accuracy"] = float(tp.sum() / max(c.sum(), 1))
+    return out
+
+
+def agreement(truth_log, model_log):
+    a, b = labels(truth_log), labels(model_log)
+    common = sorted(set(a) & set(b))
+    same = sum(a[t][0] == b[t][0] for t in common)
+    unsafe = [t for t in common if a[t][0]]
+    found = sum(b[t][0] for t in unsafe)
+    diff = sum(abs(a[t][1] - b[t][1]) for t in common)
+    return {"frames": len(common), "same_flag": same, "truth_unsafe": len(unsafe), "found_unsafe": found, "reward_abs_diff_sum": diff}
+
+
+def summarise(agr):
+    n = max(agr["frames"], 1)
+    return {
+        "frames": agr["frames"],
+        "unsafe_agreement": agr["same_flag"] / n,
+        "unsafe_recall": agr["found_unsafe"] / agr["truth_unsafe"] if agr["truth_unsafe"] else None,
+        "mean_abs_reward_diff": agr["reward_abs_diff_sum"] / n,
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--truth", action="append", required=True)
+    p.add_argument("--model", action="append", required=True)
+    p.add_argument("--json")
+    a = p.parse_args()
+    if len(a.truth) != len(a.model):
+        sys.exit("give as many --model logs as --truth logs")
+    total_c = np.zeros((CLASSES, CLASSES), np.int64)
+    total = {"frames": 0, "same_flag": 0, "truth_unsafe": 0, "found_unsafe": 0, "reward_abs_diff_sum": 0.0}
+    per = []
+    for truth, model in zip(a.truth, a.model):
+        c, frames = confusion(truth, model)
+        agr = agreement(truth, model)
+        total_c += c
+        for k in total:
+            total[k] += agr[k]
+        row = {"truth": truth, "model": model, "map_frames": frames, "iou": scores(c), **summarise(agr)}
+        per.append(row)
+        print(json.dumps(row))
+    pooled = {"iou": scores(total_c), **summarise(total)}
+    print(json.dumps({"pooled": pooled}))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"pooled": pooled, "logs": per}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
