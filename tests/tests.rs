@@ -1681,6 +1681,59 @@ mod model {
         log
     }
 
+    /// The shipped model's unsafe-flag agreement with the ground truth's labels on
+    /// `sim_low_full.mcap`, and its recall of the unsafe frames, at least (measured
+    /// with tract: 0.777 and 0.677, 63 of 93; a margin of a few frames for other
+    /// CPUs' kernels). Issue 11 aims at 0.97 and 0.95: raise these as the model gets
+    /// there.
+    const AGREEMENT: f64 = 0.74;
+    const RECALL: f64 = 0.62;
+
+    /// `fixtures/models/unet_sim.onnx` (trained by `harl-train segment` on simulator
+    /// logs of other seeds, fixtures/README.md) labels the simulator fixture nearly as
+    /// its own ground-truth maps do.
+    #[test]
+    fn the_shipped_model_labels_a_simulator_log_as_its_ground_truth_does() {
+        let dir = scratch("model-shipped");
+        let log = fixture("sim_low_full.mcap");
+        let (truth, by_model) = (dir.join("truth.mcap"), dir.join("model.mcap"));
+        label_ok(log.to_str().unwrap(), truth.to_str().unwrap(), &[]);
+        label_ok(
+            log.to_str().unwrap(),
+            by_model.to_str().unwrap(),
+            &[
+                "--model",
+                &model("unet_sim.onnx"),
+                "--prefer-model",
+                "--engine",
+                "tract",
+            ],
+        );
+        let (a, b) = (labels(&truth), labels(&by_model));
+        assert_eq!(a.len(), b.len());
+        let same = a
+            .iter()
+            .zip(&b)
+            .filter(|(x, y)| x.1.r#unsafe == y.1.r#unsafe)
+            .count();
+        let unsafe_truth = a.iter().filter(|x| x.1.r#unsafe).count();
+        let found = a
+            .iter()
+            .zip(&b)
+            .filter(|(x, y)| x.1.r#unsafe && y.1.r#unsafe)
+            .count();
+        assert!(
+            unsafe_truth > 10,
+            "the fixture has unsafe frames: {unsafe_truth}"
+        );
+        let agreement = same as f64 / a.len() as f64;
+        let recall = found as f64 / unsafe_truth as f64;
+        assert!(
+            agreement >= AGREEMENT && recall >= RECALL,
+            "unsafe flag agreement {agreement:.3}, recall {recall:.3} ({found} of {unsafe_truth})"
+        );
+    }
+
     #[test]
     fn a_real_model_segments_a_log_without_maps_end_to_end() {
         let dir = scratch("model-e2e");

@@ -10,8 +10,14 @@ over all pairs and per pair:
   (/camera/semantic), for pedestrian, road, sidewalk, zebra crossing and vehicle (car,
   truck, bus) and the mean over the classes present in the truth;
 - label agreement: share of frames with the same unsafe flag, recall of the ground
-  truth's unsafe frames, mean absolute reward difference.
-Reads with the public mcap reader; needs mcap, mcap-protobuf-support and numpy.
+  truth's unsafe frames, mean absolute reward difference;
+- the pedestrians as the risk tracker sees them (8-connected blobs of at least 12
+  pixels, METHOD.md section 4): recall of the truth's blobs (a predicted pedestrian pixel
+  on the blob) and precision of the predicted blobs (a true pedestrian pixel on it);
+- what the truth's pedestrians allow: the share of their pixels in blobs at most two
+  pixels wide and in blobs under 12 pixels, and the IoU a prediction one pixel too wide
+  (dilated) or too narrow (eroded) all round would score.
+Reads with the public mcap reader; needs mcap, mcap-protobuf-support, numpy and scipy.
 """
 
 import argparse
@@ -19,6 +25,7 @@ import json
 import sys
 
 import numpy as np
+from scipy import ndimage
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -44,7 +51,50 @@ def maps(path, topic):
         yield t, np.frombuffer(m.data, np.uint8).reshape(m.height, m.step)[:, : m.width]
 
 
-def confusion(truth_log, model_log):
+PED, MIN_BLOB = 12, 12
+EIGHT = np.ones((3, 3), bool)
+BLOB_KEYS = ("truth_blobs", "truth_blobs_found", "predicted_blobs", "predicted_blobs_true",
+             "ped_pixels", "thin_pixels", "small_pixels", "dilated_pixels", "eroded_pixels")
+
+
+def blob_counts(gt, predicted, acc):
+    """Adds one frame's blob and boundary counts to `acc`."""
+    t, p = gt == PED, predicted == PED
+    for mask, other, total, hit in ((t, p, "truth_blobs", "truth_blobs_found"),
+                                    (p, t, "predicted_blobs", "predicted_blobs_true")):
+        lab, n = ndimage.label(mask, EIGHT)
+        if n == 0:
+            continue
+        sizes = np.bincount(lab.ravel(), minlength=n + 1)
+        overlap = np.bincount(lab[other].ravel(), minlength=n + 1)
+        big = sizes[1:] >= MIN_BLOB
+        acc[total] += int(big.sum())
+        acc[hit] += int((big & (overlap[1:] > 0)).sum())
+        if mask is t:
+            acc["ped_pixels"] += int(mask.sum())
+            acc["small_pixels"] += int(sizes[1:][~big].sum())
+            for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+                if sl[1].stop - sl[1].start <= 2:
+                    acc["thin_pixels"] += int(sizes[k])
+            acc["dilated_pixels"] += int(ndimage.binary_dilation(mask, EIGHT).sum())
+            acc["eroded_pixels"] += int(ndimage.binary_erosion(mask, EIGHT).sum())
+
+
+def blob_scores(acc):
+    n = max(acc["ped_pixels"], 1)
+    return {
+        "blob_recall": acc["truth_blobs_found"] / acc["truth_blobs"] if acc["truth_blobs"] else None,
+        "blob_precision": acc["predicted_blobs_true"] / acc["predicted_blobs"] if acc["predicted_blobs"] else None,
+        "truth_blobs": acc["truth_blobs"],
+        "predicted_blobs": acc["predicted_blobs"],
+        "ped_pixels_in_blobs_at_most_2_wide": acc["thin_pixels"] / n,
+        "ped_pixels_in_blobs_under_12": acc["small_pixels"] / n,
+        "iou_one_pixel_too_wide": acc["ped_pixels"] / max(acc["dilated_pixels"], 1),
+        "iou_one_pixel_too_narrow": acc["eroded_pixels"] / n,
+    }
+
+
+def confusion(truth_log, model_log, acc):
     truth = dict(maps(truth_log, "/camera/semantic"))
     c = np.zeros((CLASSES, CLASSES), np.int64)
     frames = 0
@@ -57,6 +107,7 @@ def confusion(truth_log, model_log):
             xs = np.arange(predicted.shape[1]) * gt.shape[1] // predicted.shape[1]
             gt = gt[ys][:, xs]
         c += np.bincount(gt.astype(np.int64).ravel() * CLASSES + predicted.ravel(), minlength=CLASSES * CLASSES).reshape(CLASSES, CLASSES)
+        blob_counts(gt, predicted, acc)
         frames += 1
     return c, frames
 
@@ -69,6 +120,12 @@ def scores(c):
     out = {name: (None if np.isnan(iou[k]) or not present[k] else float(iou[k])) for k, name in NAMES.items()}
     out["mean_present"] = float(np.nanmean(iou[present])) if present.any() else None
     out["pixel_accuracy"] = float(tp.sum() / max(c.sum(), 1))
+    # Where the pedestrian's pixels went, and where the predicted ones came from.
+    ped = 12
+    if c[ped].sum() > 0:
+        row, col = c[ped] / c[ped].sum(), c[:, ped] / max(c[:, ped].sum(), 1)
+        out["pedestrian_truth_predicted_as"] = {int(k): round(float(row[k]), 3) for k in np.argsort(-row)[:4] if row[k] > 0}
+        out["pedestrian_predicted_truth_was"] = {int(k): round(float(col[k]), 3) for k in np.argsort(-col)[:4] if col[k] > 0}
     return out
 
 
@@ -103,16 +160,21 @@ def main():
     total_c = np.zeros((CLASSES, CLASSES), np.int64)
     total = {"frames": 0, "same_flag": 0, "truth_unsafe": 0, "found_unsafe": 0, "reward_abs_diff_sum": 0.0}
     per = []
+    total_blobs = dict.fromkeys(BLOB_KEYS, 0)
     for truth, model in zip(a.truth, a.model):
-        c, frames = confusion(truth, model)
+        blobs = dict.fromkeys(BLOB_KEYS, 0)
+        c, frames = confusion(truth, model, blobs)
+        for k in blobs:
+            total_blobs[k] += blobs[k]
         agr = agreement(truth, model)
         total_c += c
         for k in total:
             total[k] += agr[k]
-        row = {"truth": truth, "model": model, "map_frames": frames, "iou": scores(c), **summarise(agr)}
+        row = {"truth": truth, "model": model, "map_frames": frames, "iou": scores(c),
+               "pedestrians": blob_scores(blobs), **summarise(agr)}
         per.append(row)
         print(json.dumps(row))
-    pooled = {"iou": scores(total_c), **summarise(total)}
+    pooled = {"iou": scores(total_c), "pedestrians": blob_scores(total_blobs), **summarise(total)}
     print(json.dumps({"pooled": pooled}))
     if a.json:
         with open(a.json, "w") as f:

@@ -2,13 +2,14 @@
 """PyTorch's CPU training speed on harl's ResNet18-UNet, beside `harl-train segment`'s.
 
     python3 tools/segment_speed.py [--width 0.25] [--batch 8] [--steps 20] [--threads 2]
-        [--harl-train BIN --data LOG... [--rounds 3]]
+        [--size 224] [--harl-train BIN --data LOG... [--rounds 3]]
 
 With --harl-train, the two alternate round by round in one run: `harl-train segment`
 trains on the logs for --steps steps (no validation; its summary's frames/s, the
 reading of the logs on their own thread included), then PyTorch trains the same
 network the same number of steps on random frames in memory; the best round of each
-is printed with their ratio.
+is printed with their ratio. --size below 224 trains both on square crops of that side
+(`harl-train segment --crop`).
 
 Builds the same network as `crates/harl-train/src/segment/unet.rs` (and
 `tools/make_unet.py`): ResNet18 encoder on one grey channel, five nearest-x2 decoder
@@ -126,6 +127,8 @@ def harl_fps(a, scratch, round_):
     cmd = [a.harl_train, "segment", "--data", *a.data, "--out", out, "--width", str(a.width),
            "--decoder-min", str(a.decoder_min), "--batch-size", str(a.batch), "--steps", str(a.steps),
            "--val-frames", "0", "--checkpoint-every", str(a.steps)]
+    if a.size != 224:
+        cmd += ["--crop", str(a.size)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
     with open(os.path.join(scratch, f"round{round_}", "unet.train", "summary.json")) as f:
         return json.load(f)["frames_per_s"]
@@ -158,7 +161,7 @@ def main():
             fps, params = torch_fps(a)
             peer.append(fps)
             print(f"round {r + 1}: harl-train {harl[-1]:.2f} frames/s, torch {peer[-1]:.2f} frames/s")
-    print(f"width {a.width}, decoder-min {a.decoder_min}, batch {a.batch}, {a.steps} steps, {a.threads} threads, "
+    print(f"width {a.width}, decoder-min {a.decoder_min}, batch {a.batch}, size {a.size}, {a.steps} steps, {a.threads} threads, "
           f"torch {torch.__version__}: best harl-train {max(harl):.2f} frames/s, best torch {max(peer):.2f} "
           f"frames/s, ratio {max(harl) / max(peer):.2f}")
 

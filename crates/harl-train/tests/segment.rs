@@ -114,6 +114,33 @@ fn a_short_run_lowers_the_loss_and_finds_pedestrians_the_untrained_model_misses(
     assert!(road(val[1]) > 0.7, "road IoU {}", road(val[1]));
 }
 
+#[test]
+fn crops_centred_on_pedestrians_train_a_model_for_whole_frames() {
+    let f = fixture();
+    let out = f.dir.join("crop/unet.onnx");
+    let o = SegmentOptions {
+        learning_rate: 3e-3,
+        crop: Some(64),
+        focus: 0.5,
+        ..options(out.clone(), 150)
+    };
+    let summary =
+        train::train(std::slice::from_ref(&f.sim), &config(96), &o, &mut go).expect("train");
+    assert!(summary.last_loss < 0.6 * summary.first_loss, "{summary:?}");
+    // Validation runs on the whole 96-pixel frames the crops were cut from.
+    let m = metrics(&out);
+    let val: Vec<&serde_json::Value> = m.iter().filter_map(|l| l.get("validation")).collect();
+    let ped = |v: &serde_json::Value| v["iou"]["Pedestrian"].as_f64().unwrap_or(0.0);
+    let (before, after) = (ped(val[0]), ped(val[1]));
+    assert!(
+        after > before + 0.04 && after > 0.05,
+        "pedestrian IoU {before} -> {after}"
+    );
+    let model = std::fs::read(&out).unwrap();
+    let text = String::from_utf8_lossy(&model);
+    assert!(text.contains("harl.training.crop") && text.contains("harl.training.focus"));
+}
+
 /// The first frames of `log` as the model sees them.
 fn samples(log: &Path, config: &harl::Config, n: usize) -> Vec<Sample> {
     let mut reader = FrameReader::new(config);
@@ -262,6 +289,10 @@ fn bad_input_gets_one_line_and_the_documented_status() {
             ],
         ),
         ("fixtures/bad/truncated.mcap", vec!["truncated.mcap"]),
+        (
+            "fixtures/bad/corrupt_camera.mcap",
+            vec!["corrupt_camera.mcap", "/camera/image", "log_time"],
+        ),
     ] {
         let log = repo(log).display().to_string();
         let (code, err) = harl_train(&["segment", "--data", &log, "--out", &o, "--steps", "2"]);
@@ -299,4 +330,16 @@ fn bad_input_gets_one_line_and_the_documented_status() {
     assert!(err.contains("--resume"), "{err}");
     let (code, err) = harl_train(&["segment", "--data", &crossing, "--out", &o, "--width", "0"]);
     assert_eq!(code, 2, "{err}");
+    for (flag, value, words) in [
+        ("--crop", "100", "multiple of 32"),
+        ("--crop", "256", "at most the input size 224"),
+        ("--focus", "1.5", "[0, 1]"),
+    ] {
+        let fresh = f.dir.join("bad/fresh.onnx").display().to_string();
+        let (code, err) =
+            harl_train(&["segment", "--data", &crossing, "--out", &fresh, flag, value]);
+        assert_eq!(code, 2, "{flag} {value}: {err}");
+        assert!(err.contains(flag) && err.contains(words), "{err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+    }
 }

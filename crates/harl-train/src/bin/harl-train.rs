@@ -73,6 +73,12 @@ enum Command {
         /// Train without augmentation (brightness, contrast, shifts).
         #[arg(long)]
         no_augment: bool,
+        /// Train on square crops of this side (a multiple of 32; default the whole frame).
+        #[arg(long)]
+        crop: Option<usize>,
+        /// Share of the crops centred on a pedestrian pixel when the frame has one.
+        #[arg(long, default_value_t = SegmentOptions::default().focus)]
+        focus: f64,
         /// Share of episodes held out for validation.
         #[arg(long, default_value_t = SegmentOptions::default().heldout)]
         heldout: f64,
@@ -580,6 +586,8 @@ fn main() {
             learning_rate,
             dice_weight,
             no_augment,
+            crop,
+            focus,
             heldout,
             val_frames,
             val_every,
@@ -603,6 +611,8 @@ fn main() {
                 } else {
                     Augment::default()
                 },
+                crop,
+                focus,
                 heldout,
                 val_frames,
                 val_every,

@@ -66,8 +66,10 @@ impl Pair<'_> {
         };
         let model = &d.config.model;
         let size = model.input_size as usize;
-        let Ok(Decoded::Frame(frame)) = decoded(&self.image) else {
-            return Err(format!("{}: expected a camera frame", at(camera)));
+        let frame = match decoded(&self.image) {
+            Ok(Decoded::Frame(frame)) => frame,
+            Ok(_) => return Err(format!("{}: expected a camera frame", at(camera))),
+            Err(e) => return Err(format!("{}: {e}", at(camera))),
         };
         let grey = harl::segment::preprocess::to_grey(&frame.image, model.luma)
             .map_err(|e| format!("{}: {e}", at(camera)))?;

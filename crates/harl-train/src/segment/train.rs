@@ -29,7 +29,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use harl::Config;
 use harl::sim::rng::Rng;
 
-use super::augment::Augment;
+use super::augment::{Augment, Window};
 use super::frames::{FrameCounts, FrameReader, Sample};
 use super::loss::{Confusion, host_loss};
 use super::unet::{Unet, UnetConfig};
@@ -60,6 +60,11 @@ pub struct SegmentOptions {
     pub refresh: usize,
     /// The augmentation (`Augment::OFF` for none).
     pub augment: Augment,
+    /// Side of the square a training sample is cut from, a multiple of 32 (`None`:
+    /// the whole frame).
+    pub crop: Option<usize>,
+    /// Share of the crops centred on a pedestrian pixel (when the frame has one).
+    pub focus: f64,
     /// Share of episodes held out for validation.
     pub heldout: f64,
     /// Most validation frames.
@@ -89,6 +94,8 @@ impl Default for SegmentOptions {
             buffer: 512,
             refresh: 8,
             augment: Augment::default(),
+            crop: None,
+            focus: 0.0,
             heldout: 0.1,
             val_frames: 200,
             val_every: 500,
@@ -124,6 +131,19 @@ impl SegmentOptions {
             return Err(format!(
                 "--dice-weight: expected a finite weight of at least 0, found {}",
                 self.dice_weight
+            ));
+        }
+        if let Some(crop) = self.crop
+            && (crop < 32 || !crop.is_multiple_of(32))
+        {
+            return Err(format!(
+                "--crop: expected a multiple of 32 of at least 32, found {crop}"
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.focus) {
+            return Err(format!(
+                "--focus: expected a share in [0, 1], found {}",
+                self.focus
             ));
         }
         if !(0.0..1.0).contains(&self.heldout) {
@@ -166,7 +186,8 @@ pub struct SegmentSummary {
     pub heldout_episodes: usize,
     /// Frames used for validation.
     pub val_frames: usize,
-    /// Training frames per second over this invocation's steps (reading included).
+    /// Training samples (frames, or crops with `--crop`) per second over this
+    /// invocation's steps (reading included).
     pub frames_per_s: f64,
     /// Wall time of the whole run, s (across resumes).
     pub wall_s: f64,
@@ -434,6 +455,14 @@ fn run(
         input: config.model.input_size as usize,
     };
     unet.validate().map_err(FitError::Usage)?;
+    if let Some(crop) = options.crop
+        && crop > unet.input
+    {
+        return Err(FitError::Usage(format!(
+            "--crop: expected at most the input size {}, found {crop}",
+            unet.input
+        )));
+    }
     let (out, dir) = (&options.out, options.run_dir());
     let ckpt = dir.join("checkpoint");
     if options.resume {
@@ -570,7 +599,9 @@ fn run(
     };
 
     let (side, classes) = (unet.input, unet.classes);
-    let plane = side * side;
+    let crop = options.crop.unwrap_or(side);
+    let plane = crop * crop;
+    let focus_classes = &config.classes.pedestrian;
     let norm = (config.model.mean, config.model.std);
     let mut rng = Rng::new(state.rng);
     let [mut sum, mut ce_sum, mut dice_sum] = state.pending;
@@ -613,18 +644,20 @@ fn run(
         );
         for _ in 0..options.batch_size {
             let s = &buffer[rng.below(buffer.len())];
+            let window = Window::draw(&mut rng, &s.map, side, crop, options.focus, focus_classes);
             options.augment.apply(
                 &mut rng,
                 &s.image,
                 &s.map,
                 side,
+                window,
                 norm,
                 &mut images,
                 &mut maps,
             );
         }
         let b = options.batch_size;
-        let x = Tensor::<4>::from_data(TensorData::new(images, [b, 1, side, side]), &ad);
+        let x = Tensor::<4>::from_data(TensorData::new(images, [b, 1, crop, crop]), &ad);
         let logits = model.forward(x);
         let values: Vec<f32> = logits
             .clone()
@@ -640,7 +673,7 @@ fn run(
                 "the loss is {total} at step {step}: lower --learning-rate"
             )));
         }
-        let g = Tensor::<4>::from_data(TensorData::new(l.grad, [b, classes, side, side]), &ad);
+        let g = Tensor::<4>::from_data(TensorData::new(l.grad, [b, classes, crop, crop]), &ad);
         let surrogate = (logits * g).sum();
         let grads = GradientsParams::from_grads(surrogate.backward(), &model);
         let lr = learning_rate(options.learning_rate, step, options.steps);
@@ -704,6 +737,8 @@ fn run(
         ("harl.unet.classes".to_string(), classes.to_string()),
         ("harl.training.steps".to_string(), state.step.to_string()),
         ("harl.training.seed".to_string(), options.seed.to_string()),
+        ("harl.training.crop".to_string(), crop.to_string()),
+        ("harl.training.focus".to_string(), options.focus.to_string()),
         (
             "harl.training.data".to_string(),
             logs.iter()
