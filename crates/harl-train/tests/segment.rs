@@ -115,7 +115,7 @@ fn a_short_run_lowers_the_loss_and_finds_pedestrians_the_untrained_model_misses(
 }
 
 #[test]
-fn crops_centred_on_pedestrians_train_a_model_for_whole_frames() {
+fn a_model_trained_on_crops_labels_whole_frames() {
     let f = fixture();
     let out = f.dir.join("crop/unet.onnx");
     let o = SegmentOptions {
@@ -127,14 +127,21 @@ fn crops_centred_on_pedestrians_train_a_model_for_whole_frames() {
     let summary =
         train::train(std::slice::from_ref(&f.sim), &config(96), &o, &mut go).expect("train");
     assert!(summary.last_loss < 0.6 * summary.first_loss, "{summary:?}");
-    // Validation runs on the whole 96-pixel frames the crops were cut from.
+    // Validation scores the whole 96-pixel frames the 64-pixel crops were cut from.
     let m = metrics(&out);
     let val: Vec<&serde_json::Value> = m.iter().filter_map(|l| l.get("validation")).collect();
-    let ped = |v: &serde_json::Value| v["iou"]["Pedestrian"].as_f64().unwrap_or(0.0);
-    let (before, after) = (ped(val[0]), ped(val[1]));
+    let iou = |v: &serde_json::Value, k: &str| v["iou"][k].as_f64().unwrap_or(0.0);
+    let mean = |v: &serde_json::Value| v["mean_iou"].as_f64().unwrap_or(0.0);
     assert!(
-        after > before + 0.04 && after > 0.05,
-        "pedestrian IoU {before} -> {after}"
+        iou(val[1], "Road") > 0.7 && iou(val[1], "Sidewalk") > 0.5,
+        "whole frames after crops: {}",
+        val[1]
+    );
+    assert!(
+        mean(val[1]) > mean(val[0]) + 0.1,
+        "{} -> {}",
+        val[0],
+        val[1]
     );
     let model = std::fs::read(&out).unwrap();
     let text = String::from_utf8_lossy(&model);

@@ -7,7 +7,7 @@ mod common;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::process::Command;
-use std::sync::OnceLock;
+use std::sync::{Mutex, MutexGuard, OnceLock};
 
 use harl::segment::preprocess::{Grey, normalised_input};
 use harl::sim::policy;
@@ -33,6 +33,15 @@ struct Fixture {
 
 /// Simulated (rule-driven, medium traffic, full occlusion), labelled, an encoder
 /// pretrained on it: made once per test binary.
+/// burn seeds one generator per device for the whole process, and a network's initial
+/// weights come from it: tests that seed and build networks take turns, so that each
+/// run's weights depend on its own seed alone (in parallel, a resumed run and its
+/// uninterrupted twin could start from different weights).
+fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
@@ -135,6 +144,7 @@ fn metrics(dir: &Path) -> Vec<serde_json::Value> {
 
 #[test]
 fn features_are_cached_once_and_keyed_by_attention() {
+    let _serial = serial();
     let f = fixture();
     let a = prepared(f, true);
     let b = prepared(f, true);
@@ -157,6 +167,7 @@ fn features_are_cached_once_and_keyed_by_attention() {
 
 #[test]
 fn stacked_inputs_are_the_same_from_the_cache_and_from_a_live_memory() {
+    let _serial = serial();
     // Training walks back along the transitions; the collision test remembers the
     // frames it saw. Fed the first episode's frames in order, a memory must build every
     // input the cache builds.
@@ -189,6 +200,7 @@ fn stacked_inputs_are_the_same_from_the_cache_and_from_a_live_memory() {
 
 #[test]
 fn tract_runs_the_frozen_encoder_as_burn_does() {
+    let _serial = serial();
     let f = fixture();
     let dataset = DatasetOptions::default();
     let mut obs = Vec::new();
@@ -235,6 +247,7 @@ fn tract_runs_the_frozen_encoder_as_burn_does() {
 
 #[test]
 fn the_collision_test_sees_the_frames_the_logs_hold() {
+    let _serial = serial();
     // The first frame of the fixture's first episode, read back from the labelled log,
     // against the same frame as the collision test builds it from `Sim::start`.
     let f = fixture();
@@ -274,6 +287,7 @@ fn the_collision_test_sees_the_frames_the_logs_hold() {
 
 #[test]
 fn a_short_iql_fit_lowers_the_td_error() {
+    let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
     let out = f.dir.join("iql-td");
@@ -309,6 +323,7 @@ fn a_short_iql_fit_lowers_the_td_error() {
 
 #[test]
 fn cql_and_td3bc_lower_their_critic_loss() {
+    let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
     for algo in [AlgoKind::Cql, AlgoKind::Td3Bc] {
@@ -336,6 +351,7 @@ fn cql_and_td3bc_lower_their_critic_loss() {
 
 #[test]
 fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
+    let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
     // IQL, and the two learners that draw noise (its generator is in the checkpoint).
@@ -446,6 +462,7 @@ fn mean(v: &[f64]) -> f64 {
 
 #[test]
 fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_does_not() {
+    let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
     let untrained = f.dir.join("bc-untrained");
@@ -524,6 +541,7 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
 
 #[test]
 fn cql_and_td3bc_policies_brake_for_a_pedestrian_on_the_road() {
+    let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
     let harl = harl::Config::default();
@@ -565,6 +583,7 @@ fn harl_train(args: &[&str]) -> (i32, String) {
 
 #[test]
 fn bad_input_gets_one_line_and_the_documented_status() {
+    let _serial = serial();
     let f = fixture();
     let s = |p: &Path| p.display().to_string();
     let out = f.dir.join("bad");
