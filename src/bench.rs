@@ -74,12 +74,19 @@ pub struct BenchArgs {
     /// else the onnxruntime wheel of python3 on PATH).
     #[arg(long)]
     pub ort_lib: Option<PathBuf>,
+    /// With --model: compare it with this int8 version of it (`harl quantize`) side by
+    /// side, on each engine.
+    #[arg(long, requires = "model")]
+    pub quantized: Option<PathBuf>,
+    /// With --quantized: the log to label (default: a generated one of --frames frames).
+    #[arg(long, requires = "quantized")]
+    pub log: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
-struct Measure {
+pub(crate) struct Measure {
     frames: u64,
-    fps: f64,
+    pub(crate) fps: f64,
     rss_mib: f64,
     seconds: f64,
 }
@@ -203,7 +210,7 @@ fn measure_peer(args: &BenchArgs, log: &Path) -> Option<Measure> {
 
 /// Bare inference: `workers` threads, each with its own session, `runs` runs of `input`
 /// in all (after one untimed run each); returns runs per second.
-fn bare_inference(
+pub(crate) fn bare_inference(
     engine: &dyn crate::segment::engine::Engine,
     input: &[f32],
     workers: usize,
@@ -246,7 +253,7 @@ fn bare_inference(
 
 /// `harl label --model` end to end, in its own process; `load_s` is the model loading
 /// part of the wall time.
-fn label_with_model(
+pub(crate) fn label_with_model(
     log: &Path,
     out: &Path,
     model: &Path,
@@ -257,6 +264,7 @@ fn label_with_model(
     let t = threads.to_string();
     let mut flags: Vec<&std::ffi::OsStr> = vec![
         "--write-semantic".as_ref(),
+        "--prefer-model".as_ref(),
         "--engine".as_ref(),
         engine.as_ref(),
         "--threads".as_ref(),
@@ -497,6 +505,24 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
             file: args.dir.display().to_string(),
             message: e.to_string(),
         })?;
+        if let Some(int8) = &args.quantized {
+            let log = match &args.log {
+                Some(log) => log.clone(),
+                None => {
+                    let frames = if args.frames == 2_000 {
+                        100
+                    } else {
+                        args.frames
+                    };
+                    let log = args.dir.join(format!("synth-fleet-{frames}.mcap"));
+                    if !log.exists() {
+                        crate::synth::write_file(&log, frames, 1, false)?;
+                    }
+                    log
+                }
+            };
+            return crate::quantize::bench::run(args, model, int8, &log);
+        }
         return run_model(args, model);
     }
     std::fs::create_dir_all(&args.dir).map_err(|e| Error::Write {

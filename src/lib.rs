@@ -45,6 +45,7 @@ pub mod mcap_io;
 pub mod pipeline;
 pub mod proto;
 pub mod quality;
+pub mod quantize;
 pub mod report;
 pub mod reward;
 pub mod risk;

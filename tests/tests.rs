@@ -8,6 +8,7 @@
 )]
 
 mod batch;
+mod quantize;
 mod ros2;
 mod serve;
 mod views;

@@ -4,7 +4,9 @@
     python3 tools/model_agreement.py --truth GT.mcap --model MODEL.mcap [--truth ... --model ...] [--json FILE]
 
 GT.mcap: `harl label LOG` (ground-truth maps); MODEL.mcap: `harl label LOG --model UNET.onnx
---prefer-model --write-semantic` of the same LOG. Pairs are given in order. Prints, pooled
+--prefer-model --write-semantic` of the same LOG. Pairs are given in order. With
+`--truth-topic /harl/semantic` the truth is another model's labels (GT.mcap labelled with
+--write-semantic too): a float32 model against its int8 version. Prints, pooled
 over all pairs and per pair:
 - per-class IoU of the model's maps (/harl/semantic) against the log's maps
   (/camera/semantic), for pedestrian, road, sidewalk, zebra crossing and vehicle (car,
@@ -94,8 +96,8 @@ def blob_scores(acc):
     }
 
 
-def confusion(truth_log, model_log, acc):
-    truth = dict(maps(truth_log, "/camera/semantic"))
+def confusion(truth_log, model_log, acc, truth_topic="/camera/semantic"):
+    truth = dict(maps(truth_log, truth_topic))
     c = np.zeros((CLASSES, CLASSES), np.int64)
     frames = 0
     for t, predicted in maps(model_log, "/harl/semantic"):
@@ -154,6 +156,8 @@ def main():
     p.add_argument("--truth", action="append", required=True)
     p.add_argument("--model", action="append", required=True)
     p.add_argument("--json")
+    p.add_argument("--truth-topic", default="/camera/semantic",
+                   help="the truth logs' maps: /harl/semantic compares two models' labels (float32 against int8)")
     a = p.parse_args()
     if len(a.truth) != len(a.model):
         sys.exit("give as many --model logs as --truth logs")
@@ -163,7 +167,7 @@ def main():
     total_blobs = dict.fromkeys(BLOB_KEYS, 0)
     for truth, model in zip(a.truth, a.model):
         blobs = dict.fromkeys(BLOB_KEYS, 0)
-        c, frames = confusion(truth, model, blobs)
+        c, frames = confusion(truth, model, blobs, a.truth_topic)
         for k in blobs:
             total_blobs[k] += blobs[k]
         agr = agreement(truth, model)

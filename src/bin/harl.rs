@@ -94,6 +94,52 @@ enum Command {
     /// Label one shard of a manifest's inputs (Kubernetes Indexed Jobs, AWS Batch arrays);
     /// `harl batch report PREFIX` merges the shards' reports.
     Batch(BatchArgs),
+    /// Make a float UNet a static int8 (QDQ) model, calibrated on the frames of logs.
+    Quantize(QuantizeArgs),
+}
+
+#[derive(clap::Args)]
+struct QuantizeArgs {
+    /// The float32 ONNX model (harl's model contract).
+    #[arg(long)]
+    model: PathBuf,
+    /// Logs whose camera frames calibrate the activations' ranges.
+    #[arg(long, required = true, num_args = 1..)]
+    calibrate: Vec<PathBuf>,
+    /// The int8 model to write.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// How each activation's range is chosen: minmax (all values seen), percentile
+    /// (`--percentile` quantiles), entropy (the clipping of least KL divergence).
+    #[arg(long, value_enum, default_value = "percentile")]
+    method: harl::quantize::calibrate::Method,
+    /// The quantile for `--method percentile`, in percent.
+    #[arg(long, default_value_t = 99.999, value_parser = percent)]
+    percentile: f64,
+    /// Calibration frames, spread evenly over the logs.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
+    frames: u64,
+    /// Threads (default: the cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Activations (tensor names of the float model) to leave float, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    keep_float: Vec<String>,
+    /// A TOML file naming the camera topic and the model's preprocessing.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// No progress bar and no summary line.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+fn percent(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(p) if p > 50.0 && p <= 100.0 => Ok(p),
+        _ => Err(format!(
+            "expected a percentage above 50 and at most 100, found {s}"
+        )),
+    }
 }
 
 #[derive(clap::Args)]
@@ -615,6 +661,60 @@ fn import(dataset: harl::import::Dataset) -> Result<(), harl::import::ImportErro
     Ok(())
 }
 
+fn quantize(args: QuantizeArgs) -> Result<(), Error> {
+    let config = match &args.config {
+        Some(path) => Config::from_file(path)?,
+        None => Config::default(),
+    };
+    let started = std::time::Instant::now();
+    let options = harl::quantize::Options {
+        model: args.model.clone(),
+        calibrate: args.calibrate.clone(),
+        output: args.output.clone(),
+        method: args.method,
+        percentile: args.percentile,
+        frames: args.frames as usize,
+        threads: args
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)),
+        keep_float: args.keep_float.clone(),
+    };
+    let bar = (!args.quiet).then(|| progress_bar(Some(0)));
+    let stage = std::sync::Mutex::new(String::new());
+    let progress = |name: &str, done: usize, total: usize| {
+        if let (Some(b), Ok(mut s)) = (&bar, stage.lock()) {
+            if *s != name {
+                *s = name.to_string();
+                b.set_length(total as u64);
+                b.set_message(name.to_string());
+                b.reset();
+            }
+            b.set_position(done as u64);
+        }
+    };
+    let result = harl::quantize::run(&options, &config, &progress);
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let s = result?;
+    if !args.quiet {
+        eprintln!(
+            "harl: {}: quantized {} convolutions and {} activations ({} on {} calibration frames) into {} ({:.1} MB) in {:.1} s; maps agree with float32 on {:.2}% of the pixels of {} of those frames",
+            args.model.display(),
+            s.convolutions,
+            s.activations,
+            args.method.name(),
+            s.frames,
+            args.output.display(),
+            s.bytes as f64 / 1e6,
+            started.elapsed().as_secs_f64(),
+            100.0 * s.agreement,
+            s.checked,
+        );
+    }
+    Ok(())
+}
+
 fn simulate(args: SimulateArgs) -> Result<(), Error> {
     let options = harl::sim::RunOptions {
         episodes: args.episodes,
@@ -692,6 +792,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         )?),
         Command::Import { dataset } => Ok(import(dataset)?),
         Command::Simulate(args) => Ok(simulate(args)?),
+        Command::Quantize(args) => Ok(quantize(args)?),
         Command::Serve(args) => Ok(serve(args)?),
         Command::Watch(args) => Ok(watch(args)?),
         Command::Compare(args) => Ok(compare(args)?),
