@@ -13,7 +13,7 @@
 //! - [`Cql`]: conservative Q-learning on a SAC learner ([`cql`]).
 //! - [`Td3Bc`]: TD3 with a behaviour-cloning term in the actor's loss ([`td3bc`]).
 //!
-//! BPPO implements the same trait.
+//! - [`Bppo`]: behavior proximal policy optimisation ([`bppo`]).
 
 use std::path::Path;
 
@@ -24,9 +24,11 @@ use harl::sim::rng::Rng;
 
 use crate::nets::{Actor, Critic, Mlp, matrix, scalar, soft_update};
 
+pub mod bppo;
 pub mod cql;
 pub mod td3bc;
 
+pub use bppo::{Bppo, BppoHyper};
 pub use cql::{Cql, CqlHyper};
 pub use td3bc::{Td3Bc, Td3BcHyper};
 
@@ -42,6 +44,12 @@ pub struct Batch {
     pub next: Tensor<2>,
     /// 1 where the next state may be bootstrapped from, 0 at a terminal, [B, 1].
     pub mask: Tensor<2>,
+    /// The action logged at the next state, [B, 1] (BPPO's SARSA backup; zeros for the
+    /// others).
+    pub next_action: Tensor<2>,
+    /// The discounted return from the state on, [B, 1] (BPPO's value target; zeros for
+    /// the others).
+    pub ret: Tensor<2>,
 }
 
 /// Named losses and figures of one step.
@@ -60,6 +68,8 @@ pub enum AlgoKind {
     /// TD3 with behaviour cloning.
     #[serde(rename = "td3bc")]
     Td3Bc,
+    /// Behavior proximal policy optimisation.
+    Bppo,
 }
 
 impl AlgoKind {
@@ -70,6 +80,7 @@ impl AlgoKind {
             Self::Bc => "bc",
             Self::Cql => "cql",
             Self::Td3Bc => "td3bc",
+            Self::Bppo => "bppo",
         }
     }
 }
@@ -96,6 +107,8 @@ pub struct Hyper {
     pub cql: CqlHyper,
     /// TD3+BC's own.
     pub td3bc: Td3BcHyper,
+    /// BPPO's own.
+    pub bppo: BppoHyper,
 }
 
 impl Default for Hyper {
@@ -110,6 +123,7 @@ impl Default for Hyper {
             steps: 100_000,
             cql: CqlHyper::default(),
             td3bc: Td3BcHyper::default(),
+            bppo: BppoHyper::default(),
         }
     }
 }
@@ -126,7 +140,13 @@ pub trait Algorithm {
     fn save(&self, dir: &Path) -> Result<(), String>;
     /// Reads what [`Algorithm::save`] wrote.
     fn load(&mut self, dir: &Path) -> Result<(), String>;
+    /// Hands over a judge of policies (BPPO's `--accept-by-sim`); others ignore it.
+    fn set_judge(&mut self, _judge: Judge) {}
 }
+
+/// A policy's score by the collision test (its mean success rate; NaN when the test
+/// failed): BPPO keeps an improved policy only when it scores higher.
+pub type Judge = Box<dyn FnMut(&Actor) -> f64>;
 
 /// A new algorithm of `kind` for states of `dim` floats; `seed` seeds the noise of
 /// those that draw actions (CQL, TD3+BC).
@@ -142,6 +162,7 @@ pub fn build(
         AlgoKind::Bc => Box::new(Bc::new(dim, hyper.clone(), device)),
         AlgoKind::Cql => Box::new(Cql::new(dim, hyper.clone(), seed, device)),
         AlgoKind::Td3Bc => Box::new(Td3Bc::new(dim, hyper.clone(), seed, device)),
+        AlgoKind::Bppo => Box::new(Bppo::new(dim, hyper.clone(), seed, device)),
     }
 }
 

@@ -87,6 +87,24 @@ impl Policy {
         })
     }
 
+    /// A policy of `config` around an actor set later ([`Policy::set_actor`]; until
+    /// then a fresh one): a run's policy before it is written (BPPO's acceptance test).
+    pub fn from_parts(config: PolicyConfig, featurizer: Featurizer) -> Self {
+        let device = Device::flex();
+        let actor = Actor::new(config.feature_dim, &device).valid();
+        Self {
+            config,
+            actor,
+            featurizer,
+            device,
+        }
+    }
+
+    /// Drives with `actor` from now on.
+    pub fn set_actor(&mut self, actor: Actor) {
+        self.actor = actor;
+    }
+
     /// The policy's actions for inputs already built and normalised, [B, feature_dim]
     /// -> [B, 1] (off-policy evaluation reads them from the cache).
     pub fn mode(&self, inputs: burn::tensor::Tensor<2>) -> burn::tensor::Tensor<2> {
@@ -132,7 +150,7 @@ pub struct Setting {
 }
 
 /// What the test found for one setting.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Cell {
     /// `low`, `medium` or `high`.
     pub traffic: String,
@@ -152,7 +170,7 @@ pub struct Cell {
 }
 
 /// The test's whole result (`--json`).
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Report {
     /// The policy directory.
     pub policy: String,

@@ -53,6 +53,11 @@ pub struct FitOptions {
     pub history: History,
     /// CQL: tune the conservative multiplier (Lagrange).
     pub cql_lagrange: bool,
+    /// BPPO: episodes a setting of the collision test that accepts an improved policy
+    /// (0: the off-policy estimate decides).
+    pub accept_by_sim: u64,
+    /// BPPO: improvement steps between two acceptance decisions.
+    pub accept_every: u64,
 }
 
 impl FitOptions {
@@ -271,6 +276,10 @@ struct State {
     /// steps since the last metrics line.
     sums: Vec<(String, u64)>,
     since: u64,
+    /// Per loss, the steps that gave it (a figure a step does not have, NaN, is not
+    /// counted: BPPO's phases have figures of their own).
+    #[serde(default)]
+    counts: Vec<u64>,
 }
 
 /// Mean of inputs over the training transitions' states (a pass over the rows).
@@ -303,6 +312,44 @@ fn normalisation(
     Ok(Normalisation { mean, std })
 }
 
+/// The seed of the collision test that accepts BPPO's improved policies (not the
+/// evaluation's default, so that the final test is on episodes no decision saw).
+pub const ACCEPT_SEED: u64 = 2_000_003;
+
+/// BPPO's `--accept-by-sim N`: a policy's mean success rate over the six settings of the
+/// collision test, N episodes each, through the same observation pipeline as
+/// `harl-train eval`.
+fn sim_judge(
+    config: &PolicyConfig,
+    prepared: &Prepared,
+    episodes: u64,
+) -> Result<algo::Judge, FitError> {
+    if config.sim_seeds.contains(&ACCEPT_SEED) {
+        return Err(FitError::Usage(format!(
+            "--accept-by-sim: the training logs were simulated with seed {ACCEPT_SEED}, the acceptance test's"
+        )));
+    }
+    let harl = harl::Config::default();
+    let featurizer =
+        crate::features::Featurizer::load(&prepared.encoder_dir, prepared.attention, harl.clone())
+            .map_err(FitError::Input)?;
+    let mut policy = crate::eval::Policy::from_parts(config.clone(), featurizer);
+    Ok(Box::new(move |actor: &crate::nets::Actor| {
+        policy.set_actor(burn::module::Module::valid(actor));
+        let cells: Result<Vec<_>, String> = crate::eval::all_settings()
+            .into_iter()
+            .map(|s| crate::eval::run_setting(&policy, &harl, s, episodes, ACCEPT_SEED, &mut || ()))
+            .collect();
+        match cells {
+            Ok(cells) => cells.iter().map(|c| c.success).sum::<f64>() / cells.len().max(1) as f64,
+            Err(e) => {
+                eprintln!("harl-train: the acceptance test failed, the candidate is rejected: {e}");
+                f64::NAN
+            }
+        }
+    }))
+}
+
 /// Gathers a batch of transitions `idx` (normalised, rewards scaled and UDS-zeroed).
 pub struct Sampler<'a> {
     /// The features.
@@ -315,6 +362,55 @@ pub struct Sampler<'a> {
     pub reward_scale: f64,
     /// Earlier frames stacked into each input.
     pub history: History,
+    /// Per transition, the logged next action and the discounted return (BPPO); zeros
+    /// without them.
+    pub extras: Option<&'a Extras>,
+}
+
+/// What BPPO reads beside a transition: the action logged at its next state (SARSA)
+/// and the discounted return from it to its episode's end (the value's target).
+#[derive(Debug, Clone, Default)]
+pub struct Extras {
+    /// Per transition: the next transition's action (its own at an episode's end).
+    pub next_action: Vec<f32>,
+    /// Per transition: sum of discount^k times the (scaled, UDS-zeroed) reward k steps on.
+    pub ret: Vec<f32>,
+}
+
+/// [`Extras`] of every transition of `set`: a transition's successor is the one whose
+/// state is its next state, within the episode and unless it is terminal.
+pub fn extras(set: &FeatureSet, zeroed: &[bool], reward_scale: f64, discount: f64) -> Extras {
+    let ts = &set.transitions;
+    let by_obs: std::collections::HashMap<u64, usize> =
+        ts.iter().enumerate().map(|(i, t)| (t.obs, i)).collect();
+    let succ: Vec<Option<usize>> = ts
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            by_obs
+                .get(&t.next)
+                .copied()
+                .filter(|&j| j > i && ts[j].episode == t.episode && !t.terminal)
+        })
+        .collect();
+    let mut ret = vec![0f64; ts.len()];
+    for i in (0..ts.len()).rev() {
+        let t = &ts[i];
+        let r = if zeroed[t.episode as usize] {
+            0.0
+        } else {
+            f64::from(t.reward) * reward_scale
+        };
+        ret[i] = r + succ[i].map_or(0.0, |j| discount * ret[j]);
+    }
+    Extras {
+        next_action: ts
+            .iter()
+            .zip(&succ)
+            .map(|(t, s)| s.map_or(t.action, |j| ts[j].action))
+            .collect(),
+        ret: ret.into_iter().map(|r| r as f32).collect(),
+    }
 }
 
 impl Sampler<'_> {
@@ -324,6 +420,7 @@ impl Sampler<'_> {
         let n = idx.len();
         let (mut obs, mut next) = (vec![0f32; n * d], vec![0f32; n * d]);
         let (mut action, mut reward, mut mask) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+        let (mut next_action, mut ret) = (vec![0f32; n], vec![0f32; n]);
         for (k, &i) in idx.iter().enumerate() {
             let t = &self.set.transitions[i];
             let (o, x) = (&mut obs[k * d..(k + 1) * d], &mut next[k * d..(k + 1) * d]);
@@ -340,6 +437,10 @@ impl Sampler<'_> {
                 (f64::from(t.reward) * self.reward_scale) as f32
             };
             mask[k] = if t.terminal { 0.0 } else { 1.0 };
+            if let Some(e) = self.extras {
+                next_action[k] = e.next_action[i];
+                ret[k] = e.ret[i];
+            }
         }
         Ok(Batch {
             obs: matrix(obs, d, device),
@@ -347,6 +448,8 @@ impl Sampler<'_> {
             reward: matrix(reward, 1, device),
             next: matrix(next, d, device),
             mask: matrix(mask, 1, device),
+            next_action: matrix(next_action, 1, device),
+            ret: matrix(ret, 1, device),
         })
     }
 }
@@ -408,13 +511,15 @@ pub fn fit(
         .collect();
     let reward_scale = match options.algo {
         AlgoKind::Bc => 1.0,
-        AlgoKind::Iql | AlgoKind::Cql | AlgoKind::Td3Bc => reward_scale(&returns),
+        AlgoKind::Iql | AlgoKind::Cql | AlgoKind::Td3Bc | AlgoKind::Bppo => reward_scale(&returns),
     };
     let mut hyper = Hyper {
         steps: options.steps,
         ..Hyper::default()
     };
     hyper.cql.lagrange = options.cql_lagrange;
+    hyper.bppo.accept_by_sim = options.accept_by_sim;
+    hyper.bppo.accept_every = options.accept_every.max(1);
     let history = options.history;
     let dim = history.dim(set.feature_dim);
     let norm = normalisation(set, history, &train)?;
@@ -443,6 +548,9 @@ pub fn fit(
     let device = Device::flex();
     device.seed(options.seed);
     let mut algo = algo::build(options.algo, dim, &hyper, options.seed, &device);
+    if options.algo == AlgoKind::Bppo && options.accept_by_sim > 0 {
+        algo.set_judge(sim_judge(&config, prepared, options.accept_by_sim)?);
+    }
     let mut state = State {
         step: 0,
         rng: Rng::stream(options.seed, 3).state(),
@@ -450,6 +558,7 @@ pub fn fit(
         wall_s: 0.0,
         sums: Vec::new(),
         since: 0,
+        counts: Vec::new(),
     };
     if options.resume {
         let old = std::fs::read_to_string(out.join("config.toml")).map_err(|e| {
@@ -483,12 +592,15 @@ pub fn fit(
         copy_encoder(&prepared.encoder_dir, &out.join("encoder"))?;
         std::fs::write(&metrics_path, b"").map_err(io_err(&metrics_path))?;
     }
+    let extras = (options.algo == AlgoKind::Bppo)
+        .then(|| extras(set, &split.zeroed, reward_scale, hyper.discount));
     let sampler = Sampler {
         set,
         norm: &norm,
         zeroed: &split.zeroed,
         reward_scale,
         history,
+        extras: extras.as_ref(),
     };
     // Up to 1024 transitions spread evenly over a list.
     let probe = |of: &[usize]| -> Result<Option<Batch>, FitError> {
@@ -506,9 +618,17 @@ pub fn fit(
         .open(&metrics_path)
         .map_err(io_err(&metrics_path))?;
     let mut rng = Rng::new(state.rng);
-    let mut sums: Vec<(String, f64)> = std::mem::take(&mut state.sums)
+    let counts = std::mem::take(&mut state.counts);
+    let mut sums: Vec<(String, f64, u64)> = std::mem::take(&mut state.sums)
         .into_iter()
-        .map(|(k, bits)| (k, f64::from_bits(bits)))
+        .enumerate()
+        .map(|(i, (k, bits))| {
+            (
+                k,
+                f64::from_bits(bits),
+                counts.get(i).copied().unwrap_or(state.since),
+            )
+        })
         .collect();
     let mut since = state.since;
     let mut last_td = None;
@@ -524,11 +644,14 @@ pub fn fit(
         if sums.is_empty() {
             sums = losses
                 .iter()
-                .map(|(k, _)| ((*k).to_string(), 0.0))
+                .map(|(k, _)| ((*k).to_string(), 0.0, 0))
                 .collect();
         }
         for (s, (_, v)) in sums.iter_mut().zip(&losses) {
-            s.1 += v;
+            if !v.is_nan() {
+                s.1 += v;
+                s.2 += 1;
+            }
         }
         since += 1;
         state.step += 1;
@@ -537,8 +660,13 @@ pub fn fit(
         if state.step.is_multiple_of(options.log_every) || done {
             let mut line = serde_json::Map::new();
             line.insert("step".into(), state.step.into());
-            for (k, s) in &sums {
-                line.insert(k.clone(), (s / since as f64).into());
+            for (k, s, n) in &sums {
+                let v = if *n > 0 {
+                    (s / *n as f64).into()
+                } else {
+                    serde_json::Value::Null
+                };
+                line.insert(k.clone(), v);
             }
             let td = heldout_batch.as_ref().and_then(|b| algo.td_error(b));
             last_td = td;
@@ -570,7 +698,11 @@ pub fn fit(
             state.wall_s += clock.elapsed().as_secs_f64();
             clock = Instant::now();
             state.rng = rng.state();
-            state.sums = sums.iter().map(|(k, v)| (k.clone(), v.to_bits())).collect();
+            state.sums = sums
+                .iter()
+                .map(|(k, v, _)| (k.clone(), v.to_bits()))
+                .collect();
+            state.counts = sums.iter().map(|(_, _, n)| *n).collect();
             state.since = since;
             metrics.flush().map_err(io_err(&metrics_path))?;
             save_checkpoint(&*algo, &state, &ckpt)?;

@@ -23,3 +23,4 @@ pub mod onnx;
 pub mod ope;
 pub mod pretrain;
 pub mod segment;
+pub mod table;

@@ -153,6 +153,17 @@ impl Actor {
         (u.tanh(), gauss - log_det)
     }
 
+    /// Draws of the Gaussian [`Actor::log_prob`] scores (around the mean action, with
+    /// the spread) for standard normal noise `eps`, [B, 1], clamped to [-1, 1].
+    pub fn sample_gaussian(&self, obs: Tensor<2>, eps: Tensor<2>) -> Tensor<2> {
+        let log_std = self
+            .log_std
+            .val()
+            .clamp(LOG_STD.0, LOG_STD.1)
+            .unsqueeze::<2>();
+        (self.mean(obs) + log_std.exp() * eps).clamp(-1.0, 1.0)
+    }
+
     /// log pi(action | obs), [B, 1].
     pub fn log_prob(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
         let mean = self.mean(obs);

@@ -103,6 +103,7 @@ pub fn fqe(
         zeroed: &zeroed,
         reward_scale: 1.0,
         history: config.history,
+        extras: None,
     };
     let mut q = Mlp::new(dim + 1, 1, &ad);
     let mut target = q.valid();

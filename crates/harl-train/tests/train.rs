@@ -131,6 +131,8 @@ fn options(algo: AlgoKind, steps: u64, out: PathBuf) -> FitOptions {
         out,
         history: History::NONE,
         cql_lagrange: false,
+        accept_by_sim: 0,
+        accept_every: 1,
     }
 }
 
@@ -350,12 +352,151 @@ fn cql_and_td3bc_lower_their_critic_loss() {
 }
 
 #[test]
+fn bppo_learns_its_value_q_and_behaviour_then_improves() {
+    let _serial = serial();
+    let f = fixture();
+    let p = prepared(f, true);
+    let out = f.dir.join("bppo-loss");
+    fit::fit(&options(AlgoKind::Bppo, 200, out.clone()), &p, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("fit");
+    let m = metrics(&out);
+    assert_eq!(m.len(), 8);
+    let at = |i: usize, k: &str| m[i][k].as_f64();
+    for k in ["value_loss", "q_loss", "bc_loss"] {
+        let (first, last) = (at(0, k).expect(k), at(6, k).expect(k));
+        assert!(
+            last < first,
+            "{k}: {first} over steps 1-25, {last} over 151-175"
+        );
+        // The first phase ends at step 180: its figures are over steps 176-179.
+        assert!(at(7, k).is_some(), "{k} at the last line");
+        assert!(
+            at(6, "improve_loss").is_none(),
+            "no improvement before step 180"
+        );
+    }
+    let accepted = at(7, "accepted").expect("accepted share");
+    assert!((0.0..=1.0).contains(&accepted), "{accepted}");
+    let clip = at(7, "clip").expect("clip");
+    assert!(clip < 0.25 && clip > 0.25 * 0.96f64.powi(21), "{clip}");
+    assert!(at(7, "td_error_heldout").is_some_and(f64::is_finite));
+}
+
+#[test]
+fn bppo_accepts_by_the_collision_test_when_asked() {
+    let _serial = serial();
+    let f = fixture();
+    let p = prepared(f, true);
+    let score = |dir: &Path| {
+        let text = std::fs::read_to_string(dir.join("checkpoint").join("accepted.txt"))
+            .expect("accepted.txt");
+        text.split_whitespace().nth(1).expect("score").to_string()
+    };
+    // 60 steps: the improvement is steps 54 to 59, decisions after 5 of them and at the end.
+    let by_q = f.dir.join("bppo-ope");
+    fit::fit(&options(AlgoKind::Bppo, 60, by_q.clone()), &p, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("fit");
+    assert_eq!(score(&by_q), "none", "the off-policy estimate decided");
+    let by_sim = f.dir.join("bppo-sim");
+    let mut o = options(AlgoKind::Bppo, 60, by_sim.clone());
+    o.accept_by_sim = 1;
+    o.accept_every = 5;
+    fit::fit(&o, &p, &mut |_| ControlFlow::Continue(())).expect("fit");
+    let bits: u64 = score(&by_sim)
+        .parse()
+        .expect("the old policy's success rate");
+    let success = f64::from_bits(bits);
+    assert!((0.0..=1.0).contains(&success), "{success}");
+    let m = metrics(&by_sim);
+    assert!(m.last().and_then(|l| l["accepted"].as_f64()).is_some());
+    let config = std::fs::read_to_string(by_sim.join("config.toml")).expect("config");
+    assert!(config.contains("accept_by_sim = 1"), "{config}");
+}
+
+#[test]
+fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
+    use harl_train::table::{self, Labels, TableOptions};
+    let _serial = serial();
+    let f = fixture();
+    let p = prepared(f, true);
+    let out = f.dir.join("table");
+    let _ = std::fs::remove_dir_all(&out);
+    let options = TableOptions {
+        out: out.clone(),
+        steps: 20,
+        batch_size: 32,
+        seed: 1,
+        uds: 0.5,
+        episodes: 1,
+        eval_seed: harl_train::eval::DEFAULT_SEED,
+    };
+    let mut stages = Vec::new();
+    let rows = table::run(&options, &p, &mut |s| stages.push(s.to_string())).expect("table");
+    assert_eq!(rows.len(), 8, "four algorithms on Gen and UDS");
+    assert_eq!(stages.len(), 16, "a fit and a test each: {stages:?}");
+    for r in &rows {
+        let report = r.report.as_ref().expect("tested");
+        assert_eq!(report.cells.len(), 6);
+        assert!(report.cells.iter().all(|c| c.episodes == 1));
+    }
+    let md = std::fs::read_to_string(out.join("table.md")).expect("table.md");
+    assert_eq!(
+        md.lines().filter(|l| l.starts_with("| harl ")).count(),
+        8,
+        "{md}"
+    );
+    // The paper has IQL, CQL and BPPO rows; TD3+BC is harl's addition.
+    assert_eq!(
+        md.lines().filter(|l| l.starts_with("| paper ")).count(),
+        6,
+        "{md}"
+    );
+    assert!(md.contains("| paper IQL (Gen) | 100/0/0, 3.89 |"), "{md}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).expect("json"))
+            .expect("json");
+    assert_eq!(json["rows"].as_array().map(Vec::len), Some(8));
+    // A cut-short table: one test lost, one run stopped before its first checkpoint.
+    let lost = table::run_dir(&out, AlgoKind::Cql, Labels::Uds).join("eval.json");
+    std::fs::remove_file(&lost).expect("remove");
+    let cut = table::run_dir(&out, AlgoKind::Td3Bc, Labels::Gen);
+    std::fs::remove_file(cut.join("summary.json")).expect("remove");
+    std::fs::remove_dir_all(cut.join("checkpoint")).expect("remove");
+    let mut again = Vec::new();
+    table::run(&options, &p, &mut |s| again.push(s.to_string())).expect("table");
+    assert_eq!(
+        again,
+        vec![
+            "collision test cql (UDS)",
+            "fit td3bc (Gen)",
+            "collision test td3bc (Gen)"
+        ],
+        "only what was missing is redone (a run trained anew is tested anew)"
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("table.md")).expect("table.md"),
+        md,
+        "the same seeds give the same table"
+    );
+}
+
+#[test]
 fn a_resumed_run_ends_where_an_uninterrupted_one_does() {
     let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
-    // IQL, and the two learners that draw noise (its generator is in the checkpoint).
-    for algo in [AlgoKind::Iql, AlgoKind::Cql, AlgoKind::Td3Bc] {
+    // IQL, and the learners that draw noise (its generator is in the checkpoint); BPPO
+    // stops in its first phase and resumes into its improvement (from step 108).
+    for algo in [
+        AlgoKind::Iql,
+        AlgoKind::Cql,
+        AlgoKind::Td3Bc,
+        AlgoKind::Bppo,
+    ] {
         resume_equals_whole(f, &p, algo);
     }
 }
@@ -540,7 +681,7 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
 }
 
 #[test]
-fn cql_and_td3bc_policies_brake_for_a_pedestrian_on_the_road() {
+fn cql_td3bc_and_bppo_policies_brake_for_a_pedestrian_on_the_road() {
     let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
@@ -549,7 +690,11 @@ fn cql_and_td3bc_policies_brake_for_a_pedestrian_on_the_road() {
     // TD3+BC's actor follows its critic's Q (alpha 2.5) more than the logged actions,
     // and the critic needs more steps to learn that speed near a pedestrian costs:
     // after 4000 steps it brakes at -0.07 on average, after 6000 at -0.15.
-    for (algo, steps) in [(AlgoKind::Td3Bc, 6000), (AlgoKind::Cql, 1500)] {
+    for (algo, steps) in [
+        (AlgoKind::Td3Bc, 6000),
+        (AlgoKind::Cql, 1500),
+        (AlgoKind::Bppo, 1500),
+    ] {
         let dir = f.dir.join(format!("{}-trained", algo.name()));
         fit::fit(&options(algo, steps, dir.clone()), &p, &mut |_| {
             ControlFlow::Continue(())

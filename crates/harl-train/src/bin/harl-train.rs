@@ -189,6 +189,14 @@ enum Command {
         /// CQL: tune the conservative term's multiplier (Lagrange) instead of fixing it.
         #[arg(long)]
         cql_lagrange: bool,
+        /// BPPO: accept an improved policy by the collision test, N episodes a setting
+        /// (seed 2000003), instead of by the off-policy estimate.
+        #[arg(long, value_name = "N")]
+        accept_by_sim: Option<u64>,
+        /// BPPO: improvement steps between two acceptance decisions (default 1; 100
+        /// with --accept-by-sim).
+        #[arg(long, value_name = "K")]
+        accept_every: Option<u64>,
     },
     /// The collision test: the policy drives the simulator.
     Eval {
@@ -235,6 +243,44 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// The paper's comparison: IQL, CQL, BPPO and TD3+BC on Gen and UDS labels, each in
+    /// the collision test's six settings; DIR/table.md and DIR/table.json (resumable).
+    Table {
+        /// Labelled logs (`harl label` output).
+        #[arg(long, required = true, num_args = 1..)]
+        data: Vec<PathBuf>,
+        /// The table's directory (runs, tests and tables; rerun to continue).
+        #[arg(long)]
+        out: PathBuf,
+        /// A trained encoder (`harl-train encoder`); default: DIR/encoder, trained on
+        /// the logs with the encoder's defaults unless it is there.
+        #[arg(long)]
+        encoder: Option<PathBuf>,
+        /// Training steps of every run.
+        #[arg(long, default_value_t = 30_000)]
+        steps: u64,
+        /// Transitions a step.
+        #[arg(long, default_value_t = 256)]
+        batch_size: usize,
+        /// Seed of every run.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Share of episodes the UDS rows relabel with reward 0 (the paper: 50 of 100).
+        #[arg(long, default_value_t = 0.5)]
+        uds: f64,
+        /// Collision-test episodes a setting.
+        #[arg(long, default_value_t = 100)]
+        episodes: u64,
+        /// Seed of the collision test's episodes.
+        #[arg(long, default_value_t = eval::DEFAULT_SEED)]
+        eval_seed: u64,
+        /// The feature cache (as for `fit`).
+        #[arg(long)]
+        cache: Option<PathBuf>,
+        /// A gap between labelled frames longer than this ends an episode (seconds).
+        #[arg(long, default_value_t = 1.0)]
+        gap_s: f64,
+    },
 }
 
 /// `--algo`.
@@ -249,6 +295,8 @@ enum Algo {
     /// TD3 with behaviour cloning.
     #[value(name = "td3bc")]
     Td3Bc,
+    /// Behavior proximal policy optimisation.
+    Bppo,
 }
 
 type Failure = (String, i32);
@@ -424,6 +472,63 @@ fn fit_cmd(
         summary
             .td_error_heldout
             .map_or_else(String::new, |td| format!(", held-out TD error {td:.4}"))
+    );
+    Ok(())
+}
+
+fn table_cmd(
+    data: &[PathBuf],
+    encoder: Option<PathBuf>,
+    options: &harl_train::table::TableOptions,
+    cache: Option<PathBuf>,
+    gap_s: f64,
+) -> Result<(), Failure> {
+    if options.steps == 0 || options.episodes == 0 || options.batch_size == 0 {
+        return Err((
+            "--steps, --episodes and --batch-size: expected at least 1".into(),
+            2,
+        ));
+    }
+    if !(0.0..=1.0).contains(&options.uds) {
+        return Err((
+            format!(
+                "--uds: expected a fraction in [0, 1], found {}",
+                options.uds
+            ),
+            2,
+        ));
+    }
+    std::fs::create_dir_all(&options.out)
+        .map_err(|e| (format!("{}: {e}", options.out.display()), 1))?;
+    let encoder = match encoder {
+        Some(e) => e,
+        None => {
+            let dir = options.out.join("encoder");
+            if !dir.join("encoder.safetensors").exists() {
+                let _ = std::fs::remove_dir_all(&dir);
+                let pretrain = PretrainOptions {
+                    seed: options.seed,
+                    out: dir.clone(),
+                    ..PretrainOptions::default()
+                };
+                encoder_cmd(data, &pretrain, gap_s)?;
+            }
+            dir
+        }
+    };
+    let dataset = dataset_options(gap_s)?;
+    let prepared = prepare(data, &encoder, true, cache, &dataset)?;
+    let started = std::time::Instant::now();
+    let rows = harl_train::table::run(options, &prepared, &mut |stage| {
+        eprintln!("harl-train: table: {stage}");
+    })
+    .map_err(|e| (e.to_string(), e.exit_code()))?;
+    print!("{}", harl_train::table::markdown(&rows));
+    println!(
+        "harl-train: table in {}: {} setups, {:.0} s this run",
+        options.out.display(),
+        rows.len(),
+        started.elapsed().as_secs_f64()
     );
     Ok(())
 }
@@ -666,6 +771,8 @@ fn main() {
             history,
             history_stride,
             cql_lagrange,
+            accept_by_sim,
+            accept_every,
         } => {
             let options = FitOptions {
                 algo: match algo {
@@ -673,6 +780,7 @@ fn main() {
                     Algo::Bc => AlgoKind::Bc,
                     Algo::Cql => AlgoKind::Cql,
                     Algo::Td3Bc => AlgoKind::Td3Bc,
+                    Algo::Bppo => AlgoKind::Bppo,
                 },
                 steps,
                 batch_size,
@@ -688,8 +796,34 @@ fn main() {
                     stride: history_stride,
                 },
                 cql_lagrange,
+                accept_by_sim: accept_by_sim.unwrap_or(0),
+                accept_every: accept_every.unwrap_or(if accept_by_sim.is_some() { 100 } else { 1 }),
             };
             fit_cmd(&data, &encoder, &options, !no_attention, cache, gap_s)
+        }
+        Command::Table {
+            data,
+            out,
+            encoder,
+            steps,
+            batch_size,
+            seed,
+            uds,
+            episodes,
+            eval_seed,
+            cache,
+            gap_s,
+        } => {
+            let options = harl_train::table::TableOptions {
+                out,
+                steps,
+                batch_size,
+                seed,
+                uds,
+                episodes,
+                eval_seed,
+            };
+            table_cmd(&data, encoder, &options, cache, gap_s)
         }
         Command::Ope {
             policy,
