@@ -184,55 +184,28 @@ fn probe_plan(
     Ok(model)
 }
 
-/// The probe plan and the frames it runs on.
-struct Probe<'a> {
-    plan: &'a Arc<TypedSimplePlan>,
-    frames: &'a [Vec<f32>],
-    size: usize,
+/// Shares `frames` out over `threads` threads. Each thread opens its own worker state
+/// with `open` (engine states are not shared) and folds its frames into its own `T`
+/// with `step`; the folds are returned. `progress` hears `stage` after every frame.
+fn share_frames<S, T: Send>(
+    frames: &[Vec<f32>],
     threads: usize,
-    progress: Progress<'a>,
-}
-
-/// Runs `f` on every frame's outputs, frames shared out over `threads` states; each
-/// thread folds into its own `T`, and the folds are returned.
-fn over_frames<T: Send>(
-    probe: &Probe<'_>,
     stage: &str,
-    init: impl Fn() -> T + Sync,
-    f: impl Fn(&mut T, &[&[f32]]) + Sync,
+    progress: Progress<'_>,
+    open: impl Fn() -> Result<(S, T), String> + Sync,
+    step: impl Fn(&mut S, &mut T, &[f32]) -> Result<(), String> + Sync,
 ) -> Result<Vec<T>, String> {
-    let Probe {
-        plan,
-        frames,
-        size,
-        threads,
-        progress,
-    } = *probe;
     let done = AtomicUsize::new(0);
     let next = AtomicUsize::new(0);
     progress(stage, 0, frames.len());
     std::thread::scope(|scope| {
         let handles: Vec<_> = (0..threads.max(1))
             .map(|_| {
-                let (done, next, init, f) = (&done, &next, &init, &f);
+                let (done, next, open, step) = (&done, &next, &open, &step);
                 scope.spawn(move || -> Result<T, String> {
-                    let mut state = TypedSimpleState::new(plan).map_err(first_line)?;
-                    let mut acc = init();
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(frame) = frames.get(i) else { break };
-                        let input =
-                            Tensor::from_shape(&[1, 1, size, size], frame).map_err(first_line)?;
-                        let out = state.run(tvec!(input.into())).map_err(first_line)?;
-                        let slices = out
-                            .iter()
-                            .map(|t| {
-                                t.try_as_plain_ram()
-                                    .and_then(|p| p.as_slice::<f32>())
-                                    .map_err(first_line)
-                            })
-                            .collect::<Result<Vec<_>, _>>()?;
-                        f(&mut acc, &slices);
+                    let (mut state, mut acc) = open()?;
+                    while let Some(frame) = frames.get(next.fetch_add(1, Ordering::Relaxed)) {
+                        step(&mut state, &mut acc, frame)?;
                         let d = done.fetch_add(1, Ordering::Relaxed) + 1;
                         progress(stage, d, frames.len());
                     }
@@ -242,20 +215,76 @@ fn over_frames<T: Send>(
             .collect();
         handles
             .into_iter()
-            .map(|h| {
-                h.join()
-                    .map_err(|_| "a calibration thread panicked".to_string())?
-            })
+            .map(|h| h.join().map_err(|_| format!("a {stage} thread panicked"))?)
             .collect()
     })
+}
+
+/// The probe plan and the frames it runs on.
+struct Probe<'a> {
+    plan: &'a Arc<TypedSimplePlan>,
+    frames: &'a [Vec<f32>],
+    size: usize,
+    threads: usize,
+    progress: Progress<'a>,
+}
+
+/// Runs the probe plan on every frame and hands `f` its outputs; each thread folds into
+/// its own `T`, and the folds are returned.
+fn over_frames<T: Send>(
+    probe: &Probe<'_>,
+    stage: &str,
+    init: impl Fn() -> T + Sync,
+    f: impl Fn(&mut T, &[&[f32]]) + Sync,
+) -> Result<Vec<T>, String> {
+    let size = probe.size;
+    share_frames(
+        probe.frames,
+        probe.threads,
+        stage,
+        probe.progress,
+        || {
+            Ok((
+                TypedSimpleState::new(probe.plan).map_err(first_line)?,
+                init(),
+            ))
+        },
+        |state, acc, frame| {
+            let input = Tensor::from_shape(&[1, 1, size, size], frame).map_err(first_line)?;
+            let out = state.run(tvec!(input.into())).map_err(first_line)?;
+            let slices = out
+                .iter()
+                .map(|t| {
+                    t.try_as_plain_ram()
+                        .and_then(|p| p.as_slice::<f32>())
+                        .map_err(first_line)
+                })
+                .collect::<Result<Vec<_>, _>>()?;
+            f(acc, &slices);
+            Ok(())
+        },
+    )
+}
+
+/// The threads' folds merged into the first.
+fn merged<T>(parts: Vec<Vec<T>>, merge: impl Fn(&mut T, &T)) -> Vec<T> {
+    let mut it = parts.into_iter();
+    let mut first = it.next().unwrap_or_default();
+    for part in it {
+        for (a, b) in first.iter_mut().zip(&part) {
+            merge(a, b);
+        }
+    }
+    first
 }
 
 /// Calibrates and writes the int8 model.
 pub fn run(options: &Options, config: &Config, progress: Progress<'_>) -> Result<Summary, Error> {
     let path = options.model.as_path();
     let file = read_model(path)?;
-    // The float model must meet the contract before anything else is done.
-    crate::segment::tract::TractEngine::load(path, &file.bytes, config)?;
+    // The float model must meet the contract before anything else is done; it is kept
+    // for the check of the written model's maps.
+    let float = crate::segment::tract::TractEngine::load(path, &file.bytes, config)?;
     let model = tract_onnx::pb::ModelProto::decode(&file.bytes[..])
         .map_err(|e| model_err(path, format!("expected an ONNX model, found {e}")))?;
     let keep: std::collections::HashSet<String> = options.keep_float.iter().cloned().collect();
@@ -275,60 +304,40 @@ pub fn run(options: &Options, config: &Config, progress: Progress<'_>) -> Result
     };
     // The logits: only values that can decide an argmax are worth levels, so their
     // range starts at the runner-up logit's low quantile, not at the least likely class.
-    let classes = config.classes.count as usize;
+    // Its statistics sit after the tensors', in slot `n`.
+    let (classes, n) = (config.classes.count as usize, tensors.len());
     let logits = tensors.iter().position(|t| plan.is_output(t));
-    let stats = |acc: &mut Vec<Range>, outs: &[&[f32]]| {
-        for (r, o) in acc.iter_mut().zip(outs) {
-            r.add(o);
+    let each = |outs: &[&[f32]], f: &mut dyn FnMut(usize, &[f32])| {
+        for (i, o) in outs.iter().enumerate() {
+            f(i, o);
         }
         if let Some(i) = logits {
-            acc[tensors.len()].add(&runner_up(outs[i], classes));
+            f(n, &runner_up(outs[i], classes));
         }
     };
     let ranges = over_frames(
         &run,
         "ranges",
-        || vec![Range::default(); tensors.len() + 1],
-        stats,
+        || vec![Range::default(); n + 1],
+        |acc, outs| each(outs, &mut |i, v| acc[i].add(v)),
     )
     .map_err(failed)?;
-    let mut range = vec![Range::default(); tensors.len() + 1];
-    for r in &ranges {
-        for (a, b) in range.iter_mut().zip(r) {
-            a.merge(b);
-        }
-    }
+    let range = merged(ranges, Range::merge);
     let hists: Option<Vec<Histogram>> = if options.method.needs_histogram() {
         let abs = options.method == Method::Entropy;
         let parts = over_frames(
             &run,
             "histograms",
             || {
-                let mut h: Vec<Histogram> = range[..tensors.len()]
-                    .iter()
-                    .map(|r| Histogram::new(r, abs))
-                    .collect();
-                h.push(Histogram::new(&range[tensors.len()], false));
+                let mut h: Vec<Histogram> =
+                    range[..n].iter().map(|r| Histogram::new(r, abs)).collect();
+                h.push(Histogram::new(&range[n], false));
                 h
             },
-            |acc, outs| {
-                for (h, o) in acc.iter_mut().zip(outs) {
-                    h.add(o);
-                }
-                if let Some(i) = logits {
-                    acc[tensors.len()].add(&runner_up(outs[i], classes));
-                }
-            },
+            |acc, outs| each(outs, &mut |i, v| acc[i].add(v)),
         )
         .map_err(failed)?;
-        let mut it = parts.into_iter();
-        let mut first = it.next().unwrap_or_default();
-        for part in it {
-            for (a, b) in first.iter_mut().zip(&part) {
-                a.merge(b);
-            }
-        }
-        Some(first)
+        Some(merged(parts, Histogram::merge))
     } else {
         None
     };
@@ -341,7 +350,6 @@ pub fn run(options: &Options, config: &Config, progress: Progress<'_>) -> Result
             options.percentile,
         );
         if logits == Some(i) {
-            let n = tensors.len();
             let by = match options.method {
                 Method::Minmax => Method::Minmax,
                 _ => Method::Percentile,
@@ -390,7 +398,6 @@ pub fn run(options: &Options, config: &Config, progress: Progress<'_>) -> Result
     let bytes = quantized.encode_to_vec();
     // The written model must meet the contract too, and label as the float one does.
     let out_path = options.output.as_path();
-    let float = crate::segment::tract::TractEngine::load(path, &file.bytes, config)?;
     let int8 = crate::segment::tract::TractEngine::load(out_path, &bytes, config).map_err(|e| {
         model_err(
             path,
@@ -445,49 +452,29 @@ pub fn agreement(
     let classes = config.classes.count as usize;
     let size = config.model.input_size as usize;
     let map_size = config.classes.map_size as usize;
-    let next = AtomicUsize::new(0);
-    let done = AtomicUsize::new(0);
-    progress("check", 0, frames.len());
-    let counts = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads.max(1))
-            .map(|_| {
-                let (next, done) = (&next, &done);
-                scope.spawn(move || -> Result<(u64, u64), String> {
-                    let mut sa = a.session().map_err(|e| e.message)?;
-                    let mut sb = b.session().map_err(|e| e.message)?;
-                    let (mut same, mut all) = (0u64, 0u64);
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(frame) = frames.get(i) else { break };
-                        let la = sa.logits(frame)?;
-                        let lb = sb.logits(frame)?;
-                        let ma = argmax_map(&la, classes, size, size, map_size);
-                        let mb = argmax_map(&lb, classes, size, size, map_size);
-                        same += ma
-                            .data
-                            .iter()
-                            .zip(mb.data.iter())
-                            .filter(|(x, y)| x == y)
-                            .count() as u64;
-                        all += ma.data.len() as u64;
-                        progress(
-                            "check",
-                            done.fetch_add(1, Ordering::Relaxed) + 1,
-                            frames.len(),
-                        );
-                    }
-                    Ok((same, all))
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .map_err(|_| "a check thread panicked".to_string())?
-            })
-            .collect::<Result<Vec<_>, String>>()
-    })?;
+    let counts = share_frames(
+        frames,
+        threads,
+        "check",
+        progress,
+        || {
+            let sa = a.session().map_err(|e| e.message)?;
+            let sb = b.session().map_err(|e| e.message)?;
+            Ok(((sa, sb), (0u64, 0u64)))
+        },
+        |(sa, sb), (same, all), frame| {
+            let ma = argmax_map(&sa.logits(frame)?, classes, size, size, map_size);
+            let mb = argmax_map(&sb.logits(frame)?, classes, size, size, map_size);
+            *same += ma
+                .data
+                .iter()
+                .zip(mb.data.iter())
+                .filter(|(x, y)| x == y)
+                .count() as u64;
+            *all += ma.data.len() as u64;
+            Ok(())
+        },
+    )?;
     let (same, all) = counts.iter().fold((0, 0), |(s, a), (x, y)| (s + x, a + y));
     Ok(if all == 0 {
         1.0
