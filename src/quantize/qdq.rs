@@ -417,6 +417,8 @@ pub fn rewrite(
         pair[0].name = format!("{}_QuantizeLinear", a.tensor);
         pair[1].name = format!("{}_DequantizeLinear", a.tensor);
         nodes.extend(pair);
+        // A convolution reading it finds its scale under the name it reads.
+        params.insert(read.clone(), params[&a.tensor]);
         renamed_inputs.insert(a.tensor.clone(), read);
     }
     let mut used: HashSet<String> = HashSet::new();
@@ -439,45 +441,20 @@ pub fn rewrite(
                 as usize;
             let q = quantize_weight(&floats(w)?, out_channels);
             let base = w.name.clone();
-            let (wq, ws, wz, wd) = (
-                format!("{base}_quantized"),
-                format!("{base}_scale"),
-                format!("{base}_zero_point"),
-                format!("{base}_dequantized"),
-            );
+            let wd = format!("{base}_dequantized");
             if used.insert(base.clone()) {
-                new_init.push(tensor(
-                    wq.clone(),
-                    DataType::Int8,
-                    w.dims.clone(),
-                    q.levels.iter().map(|&l| l as u8).collect(),
-                ));
-                new_init.push(tensor_f32(ws.clone(), vec![out_channels as i64], &q.scales));
-                new_init.push(tensor(
-                    wz.clone(),
-                    DataType::Int8,
-                    vec![out_channels as i64],
-                    vec![0; out_channels],
-                ));
-                nodes.push(node(
-                    "DequantizeLinear",
-                    format!("{base}_DequantizeLinear"),
-                    vec![wq, ws, wz],
-                    vec![wd.clone()],
-                    Some(0),
-                ));
+                let levels = q.levels.iter().map(|&l| l as u8).collect();
+                per_channel(
+                    &base,
+                    (DataType::Int8, w.dims.clone(), levels),
+                    &q.scales,
+                    &mut new_init,
+                    &mut nodes,
+                );
             }
             n.input[1] = wd;
             // The bias in int32 at input scale x weight scale, when the input is quantized.
-            let input_scale = params
-                .get(&n.input[0])
-                .or_else(|| {
-                    renamed_inputs
-                        .iter()
-                        .find(|(_, r)| **r == n.input[0])
-                        .and_then(|(t, _)| params.get(t))
-                })
-                .map(|p| p.scale);
+            let input_scale = params.get(&n.input[0]).map(|p| p.scale);
             if let (Some(b), Some(s_in)) = (
                 n.input.get(2).filter(|b| init.contains_key(*b)).cloned(),
                 input_scale,
@@ -493,33 +470,14 @@ pub fn rewrite(
                     })
                     .collect();
                 let name = format!("{b}_{i}");
-                let (bq, bs, bz, bd) = (
-                    format!("{name}_quantized"),
-                    format!("{name}_scale"),
-                    format!("{name}_zero_point"),
-                    format!("{name}_dequantized"),
+                let dims = vec![bias.len() as i64];
+                n.input[2] = per_channel(
+                    &name,
+                    (DataType::Int32, dims, levels),
+                    &scales,
+                    &mut new_init,
+                    &mut nodes,
                 );
-                new_init.push(tensor(
-                    bq.clone(),
-                    DataType::Int32,
-                    vec![bias.len() as i64],
-                    levels,
-                ));
-                new_init.push(tensor_f32(bs.clone(), vec![bias.len() as i64], &scales));
-                new_init.push(tensor(
-                    bz.clone(),
-                    DataType::Int32,
-                    vec![bias.len() as i64],
-                    vec![0; 4 * bias.len()],
-                ));
-                nodes.push(node(
-                    "DequantizeLinear",
-                    format!("{name}_DequantizeLinear"),
-                    vec![bq, bs, bz],
-                    vec![bd.clone()],
-                    Some(0),
-                ));
-                n.input[2] = bd;
             }
         }
         match by_producer.get(&i) {
@@ -561,6 +519,42 @@ pub fn rewrite(
         });
     }
     Ok(out)
+}
+
+/// Per-channel levels `(type, dims, little-endian bytes)` of `name` with one scale a
+/// channel and zero points of 0 (the zeros in the levels' type), and the
+/// `DequantizeLinear` (axis 0) that reads them: its output's name.
+fn per_channel(
+    name: &str,
+    (dtype, dims, levels): (DataType, Vec<i64>, Vec<u8>),
+    scales: &[f32],
+    new_init: &mut Vec<TensorProto>,
+    nodes: &mut Vec<NodeProto>,
+) -> String {
+    let width = if dtype == DataType::Int32 { 4 } else { 1 };
+    let channels = scales.len();
+    let (q, s, z, d) = (
+        format!("{name}_quantized"),
+        format!("{name}_scale"),
+        format!("{name}_zero_point"),
+        format!("{name}_dequantized"),
+    );
+    new_init.push(tensor(q.clone(), dtype, dims, levels));
+    new_init.push(tensor_f32(s.clone(), vec![channels as i64], scales));
+    new_init.push(tensor(
+        z.clone(),
+        dtype,
+        vec![channels as i64],
+        vec![0; width * channels],
+    ));
+    nodes.push(node(
+        "DequantizeLinear",
+        format!("{name}_DequantizeLinear"),
+        vec![q, s, z],
+        vec![d.clone()],
+        Some(0),
+    ));
+    d
 }
 
 fn tensor_f32(name: String, dims: Vec<i64>, v: &[f32]) -> TensorProto {
