@@ -83,6 +83,35 @@ pub struct BenchArgs {
     pub log: Option<PathBuf>,
 }
 
+impl BenchArgs {
+    /// Frames of the model benchmark: `--frames`, or 100 when it was left at the
+    /// ground-truth benchmark's default.
+    pub(crate) fn model_frames(&self) -> u64 {
+        if self.frames == 2_000 {
+            100
+        } else {
+            self.frames
+        }
+    }
+
+    /// Inference threads of the model benchmark (default: the cores).
+    pub(crate) fn model_threads(&self) -> usize {
+        self.threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from))
+    }
+
+    /// The generated fleet log (no semantic maps) of [`BenchArgs::model_frames`] frames
+    /// under `--dir`, written once and kept for reruns.
+    pub(crate) fn fleet_log(&self) -> Result<PathBuf, Error> {
+        let frames = self.model_frames();
+        let log = self.dir.join(format!("synth-fleet-{frames}.mcap"));
+        if !log.exists() {
+            crate::synth::write_file(&log, frames, 1, false)?;
+        }
+        Ok(log)
+    }
+}
+
 #[derive(Debug, Clone, Copy, Default)]
 pub(crate) struct Measure {
     frames: u64,
@@ -335,19 +364,10 @@ fn e2e_row(what: &str, (m, load_s): (Measure, f64), bare: f64) -> f64 {
 /// argmax agreement with onnxruntime, and the machine's float32 ceiling.
 fn run_model(args: &BenchArgs, model: &Path) -> Result<(), Error> {
     use crate::segment::engine::{EngineKind, load};
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
-    let frames = if args.frames == 2_000 {
-        100
-    } else {
-        args.frames
-    };
+    let threads = args.model_threads();
+    let frames = args.model_frames();
     let config = Config::default();
-    let log = args.dir.join(format!("synth-fleet-{frames}.mcap"));
-    if !log.exists() {
-        crate::synth::write_file(&log, frames, 1, false)?;
-    }
+    let log = args.fleet_log()?;
     let input = {
         let grey = crate::segment::preprocess::Grey {
             width: 224,
@@ -508,18 +528,7 @@ pub fn run(args: &BenchArgs) -> Result<(), Error> {
         if let Some(int8) = &args.quantized {
             let log = match &args.log {
                 Some(log) => log.clone(),
-                None => {
-                    let frames = if args.frames == 2_000 {
-                        100
-                    } else {
-                        args.frames
-                    };
-                    let log = args.dir.join(format!("synth-fleet-{frames}.mcap"));
-                    if !log.exists() {
-                        crate::synth::write_file(&log, frames, 1, false)?;
-                    }
-                    log
-                }
+                None => args.fleet_log()?,
             };
             return crate::quantize::bench::run(args, model, int8, &log);
         }

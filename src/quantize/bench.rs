@@ -102,9 +102,7 @@ fn line(what: &str, float: f64, int8: f64) {
 
 /// The side-by-side table.
 pub fn run(args: &BenchArgs, float: &Path, int8: &Path, log: &Path) -> Result<(), Error> {
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
+    let threads = args.model_threads();
     let config = Config::default();
     let frames = crate::segment::preprocess::normalised_input(
         &crate::segment::preprocess::Grey {
@@ -133,11 +131,7 @@ pub fn run(args: &BenchArgs, float: &Path, int8: &Path, log: &Path) -> Result<()
         engines.push(("onnxruntime", Some(lib.path.as_path())));
     }
     engines.push(("tract", None));
-    let bare_runs = if args.frames == 2_000 {
-        100
-    } else {
-        args.frames as usize
-    };
+    let bare_runs = args.model_frames() as usize;
     for (engine, lib) in &engines {
         let kind = if *engine == "tract" {
             EngineKind::Tract
