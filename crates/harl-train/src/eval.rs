@@ -198,6 +198,26 @@ pub fn run_setting(
     run_setting_in_lanes(policy, harl, setting, episodes, seed, LANES, progress)
 }
 
+/// [`run_setting`] for each of `settings`, in order.
+pub fn run_settings(
+    policy: &Policy,
+    harl: &Config,
+    settings: &[Setting],
+    episodes: u64,
+    seed: u64,
+    progress: &mut dyn FnMut(),
+) -> Result<Vec<Cell>, String> {
+    settings
+        .iter()
+        .map(|&s| run_setting(policy, harl, s, episodes, seed, &mut *progress))
+        .collect()
+}
+
+/// The mean success rate over `cells` (0 for none).
+pub fn mean_success(cells: &[Cell]) -> f64 {
+    cells.iter().map(|c| c.success).sum::<f64>() / cells.len().max(1) as f64
+}
+
 /// [`run_setting`] with `lanes` episodes side by side (the result does not depend on
 /// it: a test holds it).
 pub fn run_setting_in_lanes(

@@ -336,12 +336,16 @@ fn sim_judge(
     let mut policy = crate::eval::Policy::from_parts(config.clone(), featurizer);
     Ok(Box::new(move |actor: &crate::nets::Actor| {
         policy.set_actor(burn::module::Module::valid(actor));
-        let cells: Result<Vec<_>, String> = crate::eval::all_settings()
-            .into_iter()
-            .map(|s| crate::eval::run_setting(&policy, &harl, s, episodes, ACCEPT_SEED, &mut || ()))
-            .collect();
-        match cells {
-            Ok(cells) => cells.iter().map(|c| c.success).sum::<f64>() / cells.len().max(1) as f64,
+        let settings = crate::eval::all_settings();
+        match crate::eval::run_settings(
+            &policy,
+            &harl,
+            &settings,
+            episodes,
+            ACCEPT_SEED,
+            &mut || (),
+        ) {
+            Ok(cells) => crate::eval::mean_success(&cells),
             Err(e) => {
                 eprintln!("harl-train: the acceptance test failed, the candidate is rejected: {e}");
                 f64::NAN

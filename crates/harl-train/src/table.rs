@@ -14,7 +14,7 @@ use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 
 use crate::algo::AlgoKind;
-use crate::eval::{self, Cell, Policy, Report};
+use crate::eval::{self, Policy, Report};
 use crate::fit::{self, FitError, FitOptions, Prepared};
 use crate::history::History;
 
@@ -196,20 +196,15 @@ pub fn run(
                 let policy = Policy::load(&dir, harl.clone()).map_err(FitError::Input)?;
                 eval::check_seed(&policy.config, options.eval_seed, &dir)
                     .map_err(FitError::Usage)?;
-                let cells = eval::all_settings()
-                    .into_iter()
-                    .map(|s| {
-                        eval::run_setting(
-                            &policy,
-                            &harl,
-                            s,
-                            options.episodes,
-                            options.eval_seed,
-                            &mut || (),
-                        )
-                    })
-                    .collect::<Result<Vec<Cell>, String>>()
-                    .map_err(FitError::Io)?;
+                let cells = eval::run_settings(
+                    &policy,
+                    &harl,
+                    &eval::all_settings(),
+                    options.episodes,
+                    options.eval_seed,
+                    &mut || (),
+                )
+                .map_err(FitError::Io)?;
                 let report = Report {
                     policy: dir.display().to_string(),
                     seed: options.eval_seed,
@@ -270,8 +265,7 @@ pub fn markdown(rows: &[Row]) -> String {
                 )
             })
             .collect();
-        let mean =
-            report.cells.iter().map(|c| c.success).sum::<f64>() / report.cells.len().max(1) as f64;
+        let mean = eval::mean_success(&report.cells);
         s += &format!("| harl {name} | {} | {} |\n", cells.join(" | "), pct(mean));
         if let Some(p) = paper(r.algo, r.labels) {
             let cells: Vec<String> = (0..6)
@@ -296,8 +290,7 @@ pub fn json(rows: &[Row]) -> serde_json::Value {
         .iter()
         .filter_map(|r| {
             let report = r.report.as_ref()?;
-            let mean = report.cells.iter().map(|c| c.success).sum::<f64>()
-                / report.cells.len().max(1) as f64;
+            let mean = eval::mean_success(&report.cells);
             let paper = paper(r.algo, r.labels).map(|p| {
                 serde_json::json!({
                     "success": p.success.map(|v| v / 100.0),

@@ -131,6 +131,15 @@ impl Bppo {
         ((self.hyper.steps as f64) * (1.0 - share)).round() as u64
     }
 
+    /// The SARSA backup: r + discount * mask * Q_target(s', logged a'), [B, 1].
+    fn sarsa_target(&self, b: &Batch) -> Tensor<2> {
+        let next_q = self
+            .q_target
+            .valid()
+            .forward_actions(b.next.clone(), b.next_action.clone());
+        b.reward.clone() + b.mask.clone().mul(next_q).mul_scalar(self.hyper.discount)
+    }
+
     /// Q(s, a) of the frozen critic, [B, 1].
     fn q_of(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
         self.q.valid().forward_actions(obs, action)
@@ -190,11 +199,7 @@ impl Bppo {
         let grads = GradientsParams::from_grads(value_loss.backward(), &self.value);
         self.value = self.opt_value.step(lr, self.value.clone(), grads);
         // Q on the logged next action.
-        let next_q = self
-            .q_target
-            .valid()
-            .forward_actions(b.next.clone(), b.next_action.clone());
-        let target = b.reward.clone() + b.mask.clone().mul(next_q).mul_scalar(self.hyper.discount);
+        let target = self.sarsa_target(b);
         let q = self
             .q
             .forward_actions(b.obs.clone().autodiff(), b.action.clone().autodiff());
@@ -290,11 +295,7 @@ impl Algorithm for Bppo {
     }
 
     fn td_error(&self, b: &Batch) -> Option<f64> {
-        let next_q = self
-            .q_target
-            .valid()
-            .forward_actions(b.next.clone(), b.next_action.clone());
-        let target = b.reward.clone() + b.mask.clone().mul(next_q).mul_scalar(self.hyper.discount);
+        let target = self.sarsa_target(b);
         let q = self.q_of(b.obs.clone(), b.action.clone());
         Some(scalar((q - target).powi_scalar(2).mean()))
     }

@@ -599,11 +599,10 @@ fn eval_cmd(
     let bar = bar(episodes * settings.len() as u64, "episodes");
     bar.set_message("collision test");
     let started = std::time::Instant::now();
-    let cells = settings
-        .iter()
-        .map(|&s| eval::run_setting(&policy, &harl, s, episodes, seed, &mut || bar.inc(1)))
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| (format!("{}: {e}", dir.display()), 1))?;
+    let cells = eval::run_settings(&policy, &harl, &settings, episodes, seed, &mut || {
+        bar.inc(1)
+    })
+    .map_err(|e| (format!("{}: {e}", dir.display()), 1))?;
     bar.finish_and_clear();
     let report = Report {
         policy: dir.display().to_string(),
