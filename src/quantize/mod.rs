@@ -27,6 +27,7 @@ use crate::error::Error;
 use crate::mcap_io::walk::{self, Record};
 use crate::segment::engine::{ModelError, read_model};
 use crate::segment::preprocess::{argmax_map, normalised_input, to_grey};
+use crate::segment::tract::first_line;
 use calibrate::{Histogram, Method, QParams, Range};
 
 /// What to quantize and how.
@@ -73,10 +74,6 @@ pub type Progress<'a> = &'a (dyn Fn(&str, usize, usize) + Sync);
 
 fn model_err(path: &Path, m: impl Into<String>) -> Error {
     Error::Model(ModelError::new(path, m))
-}
-
-fn first_line(e: impl std::fmt::Display) -> String {
-    e.to_string().lines().next().unwrap_or_default().to_string()
 }
 
 /// The camera frames on the configuration's camera topic of `logs`, `want` of them

@@ -17,7 +17,8 @@ pub struct TractEngine {
     input: [usize; 4],
 }
 
-fn first_line(e: impl std::fmt::Display) -> String {
+/// The first line of an error (tract's errors carry their cause chain on the next lines).
+pub(crate) fn first_line(e: impl std::fmt::Display) -> String {
     e.to_string().lines().next().unwrap_or_default().to_string()
 }
 
