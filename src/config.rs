@@ -674,8 +674,12 @@ impl Config {
             ("risk.motion.memory_margin_s", mo.memory_margin_s),
             ("risk.motion.memory_max_s", mo.memory_max_s),
             ("risk.motion.cleared_s", mo.cleared_s),
+            ("risk.motion.beyond_kerb_m", mo.beyond_kerb_m),
         ] {
             non_negative(key, v)?;
+        }
+        if mo.min_blob_pixels == 0 {
+            return Err(invalid("risk.motion.min_blob_pixels", "must be >= 1", 0));
         }
         if !mo.road_margin_m.is_finite() {
             return Err(invalid(

@@ -11,7 +11,8 @@
 //! - does it head for the road: its lateral gap to the road edge, followed over frames,
 //!   closes fast enough to reach the road within `horizon_s`;
 //! - are its feet hidden by a vehicle that stands on the road (it may stand in the lane
-//!   in front of it);
+//!   in front of it), unless its head, put at a person's height, places it beyond the
+//!   kerb behind a parked one;
 //! - is a crossing occluded: crossing pixels next to vehicle pixels within `ahead_m`,
 //!   the place an unseen pedestrian steps out from;
 //! - did a pedestrian vanish next to a vehicle: it keeps its risk for as long as it
@@ -63,6 +64,15 @@ pub struct Motion {
     /// away), an occluded crossing counts medium, not high, for this long, s: whoever it
     /// hid has come out.
     pub cleared_s: f64,
+    /// Pedestrian blobs of at least this many pixels count (the paper's
+    /// `risk.min_blob_pixels` applies when the motion factors are off): one mostly hidden
+    /// behind a vehicle shows fewer pixels than the paper's 12.
+    pub min_blob_pixels: u32,
+    /// A pedestrian whose feet a vehicle on the road hides is put at the distance its
+    /// head's top row gives (a pedestrian of `distance.pedestrian_height_m`); when that
+    /// is at least this far beyond the road edge the vehicle stands by, it is on the
+    /// sidewalk behind a parked vehicle, not on the road, m.
+    pub beyond_kerb_m: f64,
 }
 
 impl Default for Motion {
@@ -81,6 +91,8 @@ impl Default for Motion {
             memory_margin_s: 0.5,
             memory_max_s: 6.0,
             cleared_s: 8.0,
+            min_blob_pixels: 6,
+            beyond_kerb_m: 0.5,
         }
     }
 }
@@ -116,6 +128,8 @@ struct Ground {
     f: f64,
     c: f64,
     h: f64,
+    /// A pedestrian's height, m.
+    person: f64,
 }
 
 impl Ground {
@@ -123,6 +137,26 @@ impl Ground {
     fn ahead(&self, row: usize) -> Option<f64> {
         let below = row as f64 + 0.5 - self.c;
         (below > 0.5).then(|| self.f * self.h / below)
+    }
+
+    /// How far apart two placements are against a gate of `gate` metres: at most 1
+    /// within it. `rows` widens the gate by that many image rows' worth of ground at
+    /// their distance: far off, one row spans metres, and the lowest row of a partly
+    /// hidden pedestrian jumps; a row's error moves the lateral place in proportion.
+    fn separation(&self, a: &Placed, b: &Placed, gate: f64, rows: f64) -> f64 {
+        let d = a.ahead_m.max(b.ahead_m);
+        let widen = rows * d * d / (self.f * self.h);
+        let side = a.lateral_m.abs().max(b.lateral_m.abs()) / d;
+        let ahead = (a.ahead_m - b.ahead_m) / (gate + widen);
+        let lateral = (a.lateral_m - b.lateral_m) / (gate + widen * side);
+        ahead.hypot(lateral)
+    }
+
+    /// Distance of a pedestrian whose head's top is on `row`; none at or above the
+    /// horizon of that height.
+    fn head_ahead(&self, row: usize) -> Option<f64> {
+        let below = row as f64 + 0.5 - self.c;
+        (below > 0.5 && self.h > self.person).then(|| self.f * (self.h - self.person) / below)
     }
 
     fn metres(&self, px: f64, ahead: f64) -> f64 {
@@ -135,7 +169,8 @@ fn class_at(map: &ClassMap, x: usize, y: usize) -> u8 {
 }
 
 /// Puts a blob on the ground, or none when its feet are above the horizon.
-fn place(map: &ClassMap, groups: &ClassGroups, g: &Ground, b: &Blob, gap: u32) -> Option<Placed> {
+fn place(map: &ClassMap, groups: &ClassGroups, g: &Ground, b: &Blob, m: &Motion) -> Option<Placed> {
+    let gap = m.occluder_gap_px;
     let n = map.size;
     let (left, right, bottom) = (b.left as usize, b.right as usize, b.bottom as usize);
     // A blob cut by the image's side has its feet judged at the edge column.
@@ -191,11 +226,43 @@ fn place(map: &ClassMap, groups: &ClassGroups, g: &Ground, b: &Blob, gap: u32) -
         while x1 + 1 < n && groups.is_vehicle(class_at(map, x1 + 1, row)) {
             x1 += 1;
         }
+        // The road edge beyond the vehicle, on its contact row, against where the head
+        // puts the pedestrian: a parked vehicle hides the feet of one on the sidewalk.
+        let outward = |x: usize| -> Option<usize> {
+            if (mid as f64) < g.c {
+                x.checked_sub(1)
+            } else {
+                (x + 1 < n).then_some(x + 1)
+            }
+        };
+        let mut edge = Some(mid);
+        while let Some(x) = edge {
+            let c = class_at(map, x, y);
+            if !groups.is_road(c) && !groups.is_vehicle(c) {
+                break;
+            }
+            edge = outward(x);
+        }
+        let beyond_kerb = match (edge, g.head_ahead(b.top as usize)) {
+            (Some(x), Some(head)) => {
+                let kerb = g.metres(x as f64 - g.c, ahead).abs();
+                let gap = g.metres(mid as f64 - g.c, head).abs() - kerb;
+                (gap >= m.beyond_kerb_m).then_some(gap)
+            }
+            _ => None,
+        };
+        let behind_vehicle = groups.is_road(class_at(map, mid, y)) && beyond_kerb.is_none();
         return Some(Placed {
             ahead_m: ahead,
             lateral_m: g.metres(mid as f64 - g.c, ahead),
-            off_road_m: 0.0,
-            behind_vehicle: groups.is_road(class_at(map, mid, y)),
+            // On the road as far as can be told behind a vehicle on it; beyond the kerb
+            // by the head's lateral place; not known beside a vehicle off the road.
+            off_road_m: match beyond_kerb {
+                Some(gap) => gap,
+                None if behind_vehicle => 0.0,
+                None => f64::INFINITY,
+            },
+            behind_vehicle,
             by_vehicle: true,
             vehicle_width_m: g.metres((x1 - x0 + 1) as f64, ahead),
         });
@@ -279,6 +346,9 @@ struct Track {
     matched: bool,
     /// Has been seen on the road.
     was_on_road: bool,
+    /// Was first seen where the occluder of the crossing ahead hides pedestrians: on the
+    /// road or next to a vehicle, within reach of the occluded crossing.
+    emerged: bool,
     /// Until when a vanished one is remembered (behind an occluder), s.
     remember_until_s: f64,
 }
@@ -300,6 +370,8 @@ pub struct MotionFactors {
 #[derive(Debug, Clone)]
 pub struct MotionTracker {
     m: Motion,
+    /// A pedestrian's height, m (`distance.pedestrian_height_m`).
+    person_m: f64,
     tracks: Vec<Track>,
     last_s: Option<f64>,
     /// When a pedestrian was last seen leaving the road, s.
@@ -308,9 +380,10 @@ pub struct MotionTracker {
 
 impl MotionTracker {
     /// A tracker that has seen nothing.
-    pub fn new(m: &Motion) -> Self {
+    pub fn new(m: &Motion, pedestrian_height_m: f64) -> Self {
         Self {
             m: m.clone(),
+            person_m: pedestrian_height_m,
             tracks: Vec::new(),
             last_s: None,
             cleared_at_s: None,
@@ -333,13 +406,14 @@ impl MotionTracker {
             f: focal_px,
             c: (map.size as f64 - 1.0) / 2.0,
             h: m.camera_height_m,
+            person: self.person_m,
         };
         let dt = self.last_s.map_or(0.1, |l| (t_s - l).clamp(1e-3, 1.0));
         self.last_s = Some(t_s);
         let placed: Vec<Placed> = scene
             .blobs
             .iter()
-            .filter_map(|b| place(map, groups, &g, b, m.occluder_gap_px))
+            .filter_map(|b| place(map, groups, &g, b, m))
             .collect();
 
         let occluded = occluded_crossing(map, groups, &g, m.occluder_gap_px);
@@ -354,13 +428,13 @@ impl MotionTracker {
                 .tracks
                 .iter_mut()
                 .filter(|t| !t.matched)
-                .map(|t| {
-                    let d = (t.at.ahead_m - p.ahead_m).hypot(t.at.lateral_m - p.lateral_m);
-                    (d, t)
-                })
-                .filter(|(d, _)| *d <= gate)
+                .map(|t| (g.separation(&t.at, p, gate, 0.0), t))
+                .filter(|(d, _)| *d <= 1.0)
                 .min_by(|a, b| a.0.total_cmp(&b.0));
             let on_road_now = p.off_road_m <= m.road_margin_m || p.behind_vehicle;
+            // Whether it has been on the road, for the crossing's clearing: seen there,
+            // not merely with its feet behind a vehicle.
+            let seen_on_road = on_road_now && !p.behind_vehicle;
             let approach = match best {
                 Some((_, t)) => {
                     let since = (t_s - t.seen_s).max(1e-3);
@@ -374,34 +448,38 @@ impl MotionTracker {
                         0.5 * t.lateral_mps + 0.5 * (p.lateral_m - t.at.lateral_m) / since;
                     let at_the_crossing =
                         occluded.is_some_and(|d| (d - p.ahead_m).abs() <= CROSSING_REACH_M);
-                    if t.was_on_road
+                    if t.emerged
+                        && t.was_on_road
                         && p.off_road_m >= LEFT_ROAD_M
                         && t.approach_mps < 0.0
                         && at_the_crossing
                     {
                         self.cleared_at_s = Some(t_s);
                     }
-                    t.was_on_road |= on_road_now;
+                    t.was_on_road |= seen_on_road;
                     t.at = *p;
                     t.seen_s = t_s;
                     t.matched = true;
                     t.approach_mps
                 }
                 None => {
+                    let emerged = (on_road_now || p.by_vehicle)
+                        && occluded.is_some_and(|d| (d - p.ahead_m).abs() <= CROSSING_REACH_M);
                     self.tracks.push(Track {
                         at: *p,
                         seen_s: t_s,
                         approach_mps: 0.0,
                         lateral_mps: 0.0,
                         matched: true,
-                        was_on_road: on_road_now,
+                        was_on_road: seen_on_road,
+                        emerged,
                         remember_until_s: t_s,
                     });
                     0.0
                 }
             };
             tracing::trace!(
-                "motion {t_s:.3} ahead {:.2} lat {:.2} off {:.2} behind {} by {} approach {approach:.2}",
+                "motion {t_s:.3} ahead {:.2} lat {:.2} off {:.2} behind {} by {} approach {approach:.2} occluded {occluded:?}",
                 p.ahead_m,
                 p.lateral_m,
                 p.off_road_m,
@@ -434,7 +512,12 @@ impl MotionTracker {
                 return true;
             }
             let keep = t.at.by_vehicle && t_s <= t.remember_until_s;
-            if keep && t.at.ahead_m <= m.ahead_m {
+            // A blob in view where it was is the same pedestrian, seen in parts or at
+            // another row: nothing is hidden.
+            let in_view = placed
+                .iter()
+                .any(|p| g.separation(&t.at, p, 2.0 * gate, 2.0) <= 1.0);
+            if keep && !in_view && t.at.ahead_m <= m.ahead_m {
                 let near_road = t.at.off_road_m <= m.road_margin_m + 2.0 || t.at.behind_vehicle;
                 history = history.max(if near_road { high } else { medium });
             }
@@ -448,6 +531,9 @@ impl MotionTracker {
             None if scene.crossing_pixels > 0 => low,
             None => none,
         };
+        tracing::trace!(
+            "motion-frame {t_s:.3} P {pedestrian} C {crossing} H {history} occluded {occluded:?} cleared {cleared}"
+        );
         MotionFactors {
             pedestrian,
             crossing,
@@ -570,6 +656,96 @@ mod tests {
         let mut t = RiskTracker::new(&c);
         t.update_at(&with_pedestrian(street(), 30, 125, 10), 0.0);
         assert_eq!(t.update_at(&street(), 0.1).history, 0.0);
+    }
+
+    #[test]
+    fn a_pedestrian_mostly_hidden_still_counts() {
+        // Eight pixels on the road 20 m ahead: fewer than the paper's 12.
+        let m = with_pedestrian(street(), 100, 125, 4);
+        let m = {
+            let mut m = m;
+            m.paint(102, 122, 4, 4, ROAD); // keep a column pair: 2 x 4 pixels
+            m
+        };
+        assert_eq!(
+            RiskTracker::new(&motion_config()).update(&m).pedestrian,
+            1.0
+        );
+        assert_eq!(
+            RiskTracker::new(&Config::default()).update(&m).pedestrian,
+            0.0
+        );
+    }
+
+    #[test]
+    fn feet_behind_a_parked_vehicle_are_judged_by_the_head() {
+        // A car parked against the right kerb (column 164), its ground contact on row
+        // 129 (about 15 m); a pedestrian's head above its roof, top row 115 (a person of
+        // 1.7 m about 19.6 m ahead), its feet hidden.
+        let parked = |x: usize| {
+            let mut m = street();
+            m.paint(140, 117, 24, 12, VEHICLE);
+            m.paint(x, 115, 6, 2, PEDESTRIAN);
+            m
+        };
+        let c = motion_config();
+        // Column 158: about 8.1 m to the side, beyond the kerb's 7.0 m: the sidewalk.
+        let a = RiskTracker::new(&c).update(&parked(155));
+        assert_eq!((a.pedestrian, a.unsafe_), (0.1, false));
+        // Column 142: about 5.3 m to the side, inside the road: it may stand there.
+        let a = RiskTracker::new(&c).update(&parked(139));
+        assert_eq!((a.pedestrian, a.unsafe_), (1.0, true));
+    }
+
+    #[test]
+    fn a_far_pedestrian_whose_lowest_row_jumps_leaves_no_memory() {
+        // Next to a vehicle on the sidewalk about 30 m ahead, then two rows higher (38 m):
+        // one row spans about 5 m of ground there, so it is the same pedestrian.
+        let by_van = |x: usize, feet: usize| {
+            let mut m = street();
+            m.paint(36, 114, 5, 8, VEHICLE);
+            m.paint(x, feet - 3, 4, 4, PEDESTRIAN);
+            m
+        };
+        let c = motion_config();
+        let mut t = RiskTracker::new(&c);
+        assert_eq!(t.update_at(&by_van(31, 120), 0.0).history, 0.0);
+        assert_eq!(t.update_at(&by_van(31, 118), 0.1).history, 0.0);
+        // A pedestrian much nearer (9 m) is another one: the first counts as hidden
+        // behind the vehicle it stood by.
+        let mut t = RiskTracker::new(&c);
+        t.update_at(&by_van(31, 120), 0.0);
+        assert_eq!(t.update_at(&by_van(31, 140), 0.1).history, 0.5);
+    }
+
+    #[test]
+    fn only_a_pedestrian_that_came_out_from_the_occluder_clears_the_crossing() {
+        // A crossing about 15 m ahead with a van on it (occluded); a pedestrian walks
+        // along the crossing's rows, 10 px (about 1.5 m) a frame.
+        let scene = |x: usize| {
+            let mut m = street();
+            m.paint(60, 126, 104, 5, CROSSING);
+            m.paint(120, 118, 20, 13, VEHICLE);
+            with_pedestrian(m, x, 127, 4)
+        };
+        let walk = |xs: &[usize]| {
+            let mut t = RiskTracker::new(&motion_config());
+            let mut last = None;
+            for (i, &x) in xs.iter().enumerate() {
+                last = Some(t.update_at(&scene(x), 0.1 * i as f64));
+            }
+            last.unwrap()
+        };
+        // Out from beside the van (on the road next to it), over the road and off it
+        // onto the left sidewalk: whoever the van hid has come out.
+        let a = walk(&[113, 103, 93, 83, 73, 63, 53, 43]);
+        assert!(a.occluded);
+        assert_eq!(a.crossing, 0.5);
+        // A passer-by from the left sidewalk onto the road and back: the van may still
+        // hide someone.
+        let a = walk(&[43, 53, 63, 73, 63, 53, 43]);
+        assert!(a.occluded);
+        assert_eq!(a.crossing, 1.0);
     }
 
     #[test]

@@ -41,11 +41,9 @@ impl RiskTracker {
             } else {
                 (1u64 << len) - 1
             },
-            motion: config
-                .risk
-                .motion
-                .enabled
-                .then(|| MotionTracker::new(&config.risk.motion)),
+            motion: config.risk.motion.enabled.then(|| {
+                MotionTracker::new(&config.risk.motion, config.distance.pedestrian_height_m)
+            }),
             focal_px: None,
             camera: config.camera.clone(),
             clock_s: 0.0,
@@ -56,6 +54,15 @@ impl RiskTracker {
     /// (the log's calibration, when it has one).
     pub fn set_focal_px(&mut self, focal_px: f64) {
         self.focal_px = Some(focal_px);
+    }
+
+    /// The smallest pedestrian blob that counts: the motion factors' own, else the
+    /// paper's.
+    fn min_blob_pixels(&self) -> u32 {
+        match self.motion {
+            Some(_) => self.risk.motion.min_blob_pixels,
+            None => self.risk.min_blob_pixels,
+        }
     }
 
     /// The memory bank, bit i = m_i.
@@ -73,9 +80,12 @@ impl RiskTracker {
     /// Assesses the frame at `t_s` seconds (log time).
     pub fn update_at(&mut self, map: &ClassMap, t_s: f64) -> Assessment {
         let r = &self.risk;
-        let scene = self
-            .finder
-            .scan(map, &self.groups, r.min_blob_pixels, r.surface_probe_rows);
+        let scene = self.finder.scan(
+            map,
+            &self.groups,
+            self.min_blob_pixels(),
+            r.surface_probe_rows,
+        );
         let seen = !scene.blobs.is_empty();
         self.bank = ((self.bank << 1) | u64::from(seen)) & self.mask;
         let (pedestrian, crossing, history, occluded) = match &mut self.motion {
