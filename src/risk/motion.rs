@@ -188,6 +188,15 @@ fn place(map: &ClassMap, groups: &ClassGroups, g: &Ground, b: &Blob, m: &Motion)
         (y0..=y1).any(|y| (x0..=x1).any(|x| groups.is_vehicle(class_at(map, x, y))))
     };
     let by_vehicle = near_vehicle(left, right, b.top as usize, bottom);
+    // One pixel along a row, toward the image's centre or away from it.
+    let inward = (mid as f64) < g.c;
+    let step = |x: usize, toward_centre: bool| -> Option<usize> {
+        if toward_centre == inward {
+            (x + 1 < n).then_some(x + 1)
+        } else {
+            x.checked_sub(1)
+        }
+    };
     if b.at_bottom_edge || bottom + 1 >= n {
         let ahead = g.ahead(n - 1)?;
         return Some(Placed {
@@ -228,20 +237,13 @@ fn place(map: &ClassMap, groups: &ClassGroups, g: &Ground, b: &Blob, m: &Motion)
         }
         // The road edge beyond the vehicle, on its contact row, against where the head
         // puts the pedestrian: a parked vehicle hides the feet of one on the sidewalk.
-        let outward = |x: usize| -> Option<usize> {
-            if (mid as f64) < g.c {
-                x.checked_sub(1)
-            } else {
-                (x + 1 < n).then_some(x + 1)
-            }
-        };
         let mut edge = Some(mid);
         while let Some(x) = edge {
             let c = class_at(map, x, y);
             if !groups.is_road(c) && !groups.is_vehicle(c) {
                 break;
             }
-            edge = outward(x);
+            edge = step(x, false);
         }
         let beyond_kerb = match (edge, g.head_ahead(b.top as usize)) {
             (Some(x), Some(head)) => {
@@ -271,14 +273,6 @@ fn place(map: &ClassMap, groups: &ClassGroups, g: &Ground, b: &Blob, m: &Motion)
     // The foot centre against the road edge on the row under the feet (the kerb runs
     // along the road, so its lateral place is the same on neighbouring rows): inside
     // the road by so much (negative), or outside (positive), along the row.
-    let inward = (mid as f64) < g.c;
-    let step = |x: usize, toward_centre: bool| -> Option<usize> {
-        if toward_centre == inward {
-            (x + 1 < n).then_some(x + 1)
-        } else {
-            x.checked_sub(1)
-        }
-    };
     let walk = |want_road: bool, toward_centre: bool| -> Option<usize> {
         let mut x = mid;
         let mut px = 0;
@@ -435,6 +429,8 @@ impl MotionTracker {
             // Whether it has been on the road, for the crossing's clearing: seen there,
             // not merely with its feet behind a vehicle.
             let seen_on_road = on_road_now && !p.behind_vehicle;
+            let at_the_crossing =
+                occluded.is_some_and(|d| (d - p.ahead_m).abs() <= CROSSING_REACH_M);
             let approach = match best {
                 Some((_, t)) => {
                     let since = (t_s - t.seen_s).max(1e-3);
@@ -446,8 +442,6 @@ impl MotionTracker {
                     t.approach_mps = 0.5 * t.approach_mps + 0.5 * closing;
                     t.lateral_mps =
                         0.5 * t.lateral_mps + 0.5 * (p.lateral_m - t.at.lateral_m) / since;
-                    let at_the_crossing =
-                        occluded.is_some_and(|d| (d - p.ahead_m).abs() <= CROSSING_REACH_M);
                     if t.emerged
                         && t.was_on_road
                         && p.off_road_m >= LEFT_ROAD_M
@@ -463,8 +457,7 @@ impl MotionTracker {
                     t.approach_mps
                 }
                 None => {
-                    let emerged = (on_road_now || p.by_vehicle)
-                        && occluded.is_some_and(|d| (d - p.ahead_m).abs() <= CROSSING_REACH_M);
+                    let emerged = (on_road_now || p.by_vehicle) && at_the_crossing;
                     self.tracks.push(Track {
                         at: *p,
                         seen_s: t_s,
@@ -514,10 +507,12 @@ impl MotionTracker {
             let keep = t.at.by_vehicle && t_s <= t.remember_until_s;
             // A blob in view where it was is the same pedestrian, seen in parts or at
             // another row: nothing is hidden.
-            let in_view = placed
-                .iter()
-                .any(|p| g.separation(&t.at, p, 2.0 * gate, 2.0) <= 1.0);
-            if keep && !in_view && t.at.ahead_m <= m.ahead_m {
+            let in_view = || {
+                placed
+                    .iter()
+                    .any(|p| g.separation(&t.at, p, 2.0 * gate, 2.0) <= 1.0)
+            };
+            if keep && t.at.ahead_m <= m.ahead_m && !in_view() {
                 let near_road = t.at.off_road_m <= m.road_margin_m + 2.0 || t.at.behind_vehicle;
                 history = history.max(if near_road { high } else { medium });
             }
