@@ -125,6 +125,11 @@ struct QuantizeArgs {
     /// Activations (tensor names of the float model) to leave float, comma-separated.
     #[arg(long, value_delimiter = ',')]
     keep_float: Vec<String>,
+    /// The weights' levels: reduced ([-63, 63], right on every processor) or full
+    /// ([-127, 127], for processors with VNNI or AMX, ARM, or tract alone: on other x86
+    /// processors onnxruntime's int8 kernels overflow with full-range weights).
+    #[arg(long, value_enum, default_value = "reduced")]
+    weights: harl::quantize::qdq::WeightRange,
     /// A TOML file naming the camera topic and the model's preprocessing.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -678,6 +683,7 @@ fn quantize(args: QuantizeArgs) -> Result<(), Error> {
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)),
         keep_float: args.keep_float.clone(),
+        weights: args.weights,
     };
     let bar = (!args.quiet).then(|| progress_bar(Some(0)));
     let stage = std::sync::Mutex::new(String::new());
@@ -699,11 +705,12 @@ fn quantize(args: QuantizeArgs) -> Result<(), Error> {
     let s = result?;
     if !args.quiet {
         eprintln!(
-            "harl: {}: quantized {} convolutions and {} activations ({} on {} calibration frames) into {} ({:.1} MB) in {:.1} s; maps agree with float32 on {:.2}% of the pixels of {} of those frames",
+            "harl: {}: quantized {} convolutions and {} activations ({}, {}-range weights, on {} calibration frames) into {} ({:.1} MB) in {:.1} s; maps agree with float32 on {:.2}% of the pixels of {} of those frames",
             args.model.display(),
             s.convolutions,
             s.activations,
             args.method.name(),
+            args.weights.name(),
             s.frames,
             args.output.display(),
             s.bytes as f64 / 1e6,

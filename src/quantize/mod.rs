@@ -49,6 +49,8 @@ pub struct Options {
     pub threads: usize,
     /// Activations left float (mixed precision).
     pub keep_float: Vec<String>,
+    /// The weights' int8 levels.
+    pub weights: qdq::WeightRange,
 }
 
 /// What a run did.
@@ -370,6 +372,10 @@ pub fn run(options: &Options, config: &Config, progress: Progress<'_>) -> Result
         );
     }
     metadata.insert("harl.quantize.frames".into(), frames.len().to_string());
+    metadata.insert(
+        "harl.quantize.weights".into(),
+        options.weights.name().into(),
+    );
     if !options.keep_float.is_empty() {
         metadata.insert(
             "harl.quantize.keep_float".into(),
@@ -390,8 +396,8 @@ pub fn run(options: &Options, config: &Config, progress: Progress<'_>) -> Result
         "harl.quantize.scheme".into(),
         "QDQ: activations uint8 per tensor, Conv weights int8 symmetric per output channel, biases int32".into(),
     );
-    let quantized =
-        qdq::rewrite(&model, &plan, &params, &metadata).map_err(|m| model_err(path, m))?;
+    let quantized = qdq::rewrite(&model, &plan, &params, options.weights, &metadata)
+        .map_err(|m| model_err(path, m))?;
     let bytes = quantized.encode_to_vec();
     // The written model must meet the contract too, and label as the float one does.
     let out_path = options.output.as_path();

@@ -321,27 +321,59 @@ fn node(
     }
 }
 
+/// How many int8 levels a weight may use.
+///
+/// x86 processors without VNNI (AVX2, or AVX-512 before Cascade Lake) multiply uint8
+/// activations by int8 weights with an instruction that adds two products into a
+/// saturating int16: 255 x 127 x 2 overflows it, and onnxruntime's integer kernels
+/// then give wrong sums. Weights within [-63, 63] (7 bits) cannot overflow (255 x 63 x 2
+/// = 32,130), at the cost of twice the weight step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum WeightRange {
+    /// [-63, 63]: right on every processor.
+    #[default]
+    Reduced,
+    /// [-127, 127]: finer, for processors with VNNI or AMX, ARM, or tract alone.
+    Full,
+}
+
+impl WeightRange {
+    /// The largest level.
+    pub fn max_level(self) -> i8 {
+        match self {
+            Self::Reduced => 63,
+            Self::Full => 127,
+        }
+    }
+
+    /// The range's name, as the flag spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Reduced => "reduced",
+            Self::Full => "full",
+        }
+    }
+}
+
 /// An int8 weight, per output channel: the levels and one scale a channel.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Int8Weight {
-    /// `round(w / scale[o])` in [-127, 127].
+    /// `round(w / scale[o])` in [-max, max] of the [`WeightRange`].
     pub levels: Vec<i8>,
     /// One scale per output channel.
     pub scales: Vec<f32>,
 }
 
-/// Symmetric per-channel int8 of a weight laid out `[out, ...]`.
-pub fn quantize_weight(w: &[f32], out_channels: usize) -> Int8Weight {
+/// Symmetric per-channel int8 of a weight laid out `[out, ...]`, within `range`.
+pub fn quantize_weight(w: &[f32], out_channels: usize, range: WeightRange) -> Int8Weight {
+    let top = f32::from(range.max_level());
     let per = w.len() / out_channels.max(1);
     let mut levels = Vec::with_capacity(w.len());
     let mut scales = Vec::with_capacity(out_channels);
     for c in w.chunks(per.max(1)) {
         let max = c.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        let scale = if max > 0.0 { max / 127.0 } else { 1.0 };
-        levels.extend(
-            c.iter()
-                .map(|v| (v / scale).round().clamp(-127.0, 127.0) as i8),
-        );
+        let scale = if max > 0.0 { max / top } else { 1.0 };
+        levels.extend(c.iter().map(|v| (v / scale).round().clamp(-top, top) as i8));
         scales.push(scale);
     }
     Int8Weight { levels, scales }
@@ -354,6 +386,7 @@ pub fn rewrite(
     model: &ModelProto,
     plan: &Plan,
     calibrated: &HashMap<String, QParams>,
+    weights: WeightRange,
     metadata: &BTreeMap<String, String>,
 ) -> Result<ModelProto, String> {
     let mut out = model.clone();
@@ -439,7 +472,7 @@ pub fn rewrite(
                 .first()
                 .ok_or_else(|| format!("weight {} has no dims", w.name))?
                 as usize;
-            let q = quantize_weight(&floats(w)?, out_channels);
+            let q = quantize_weight(&floats(w)?, out_channels, weights);
             let base = w.name.clone();
             let wd = format!("{base}_dequantized");
             if used.insert(base.clone()) {
@@ -607,7 +640,8 @@ mod tests {
             .into_iter()
             .map(|t| (t, QParams::of_range(-1.0, 1.0)))
             .collect();
-        let q = rewrite(&model, &plan, &params, &BTreeMap::new()).expect("rewrite");
+        let q =
+            rewrite(&model, &plan, &params, WeightRange::Full, &BTreeMap::new()).expect("rewrite");
         let g = q.graph.as_ref().expect("graph");
         assert!(g.node.iter().all(|n| n.op_type != "Relu"));
         assert_eq!(g.output[0].name, "logits");
@@ -656,7 +690,7 @@ mod tests {
     #[test]
     fn per_channel_weights_use_the_full_symmetric_range() {
         let w = [0.5, -0.25, 0.125, 0.0, 0.0, 0.0, -2.0, 1.0, 0.5];
-        let q = quantize_weight(&w, 3);
+        let q = quantize_weight(&w, 3, WeightRange::Full);
         assert_eq!(q.scales.len(), 3);
         assert!((q.scales[0] - 0.5 / 127.0).abs() < 1e-9);
         assert_eq!(q.scales[1], 1.0, "an all-zero channel");
@@ -667,5 +701,20 @@ mod tests {
             let back = f32::from(l) * q.scales[i / 3];
             assert!((back - w[i]).abs() <= q.scales[i / 3] / 2.0 + 1e-7);
         }
+    }
+
+    #[test]
+    fn reduced_weights_cannot_overflow_a_pair_of_uint8_products() {
+        let w = [0.5, -0.25, 0.125, -2.0, 1.0, 0.5];
+        let q = quantize_weight(&w, 2, WeightRange::Reduced);
+        assert!((q.scales[0] - 0.5 / 63.0).abs() < 1e-9);
+        assert_eq!(&q.levels[..3], &[63, -32, 16]);
+        assert_eq!(&q.levels[3..], &[-63, 32, 16]);
+        // Two products of the largest activation level with the largest weights, as
+        // a non-VNNI kernel adds them into an int16, stay inside it.
+        let top = i32::from(*q.levels.iter().max_by_key(|l| l.unsigned_abs()).unwrap());
+        assert!(255 * top.abs() * 2 <= i32::from(i16::MAX));
+        let full = quantize_weight(&w, 2, WeightRange::Full);
+        assert!(255 * i32::from(full.levels[0]) * 2 > i32::from(i16::MAX));
     }
 }
