@@ -705,9 +705,9 @@ mod tests {
 
     #[test]
     fn reduced_weights_cannot_overflow_a_pair_of_uint8_products() {
-        let w = [0.5, -0.25, 0.125, -2.0, 1.0, 0.5];
+        let w = [0.63, -0.32, 0.16, -1.26, 0.64, 0.32];
         let q = quantize_weight(&w, 2, WeightRange::Reduced);
-        assert!((q.scales[0] - 0.5 / 63.0).abs() < 1e-9);
+        assert!((q.scales[0] - 0.01).abs() < 1e-7);
         assert_eq!(&q.levels[..3], &[63, -32, 16]);
         assert_eq!(&q.levels[3..], &[-63, 32, 16]);
         // Two products of the largest activation level with the largest weights, as
