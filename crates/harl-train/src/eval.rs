@@ -20,6 +20,7 @@ use crate::features::{Featurizer, Frame};
 use crate::fit::{POLICY_FORMAT, PolicyConfig};
 use crate::history::Memory;
 use crate::nets::{Actor, matrix, values};
+use crate::risk::RiskState;
 
 /// Episodes run side by side.
 pub const LANES: usize = 8;
@@ -54,7 +55,8 @@ impl Policy {
         }
         let config: PolicyConfig =
             toml::from_str(&text).map_err(|e| format!("{}: {}", cp.display(), e.message()))?;
-        let featurizer = Featurizer::load(&dir.join("encoder"), config.attention, harl)?;
+        let featurizer = Featurizer::load(&dir.join("encoder"), config.attention, harl)?
+            .with_risk(config.risk_features);
         if featurizer.encoder_sha256 != config.encoder_sha256 {
             return Err(format!(
                 "{}: expected the encoder the policy trained with (sha256 {}), found {}",
@@ -184,6 +186,8 @@ struct Lane {
     sim: Sim,
     obs: harl::sim::Observation,
     memory: Memory,
+    /// The episode's risk tracker, when the policy reads one.
+    risk: Option<RiskState>,
 }
 
 /// Runs `episodes` episodes of `setting` with `seed`; `progress` hears of each episode.
@@ -245,6 +249,7 @@ pub fn run_setting_in_lanes(
             sim,
             obs,
             memory: policy.memory(),
+            risk: policy.featurizer.risk_state(),
         }
     };
     while next < episodes.min(width) {
@@ -263,11 +268,20 @@ pub fn run_setting_in_lanes(
                 normalised_input(&grey, model.input_size as usize, model)
             })
             .collect();
+        let risks: Vec<Vec<f32>> = lanes
+            .iter_mut()
+            .map(|l| {
+                l.risk
+                    .as_mut()
+                    .map_or_else(Vec::new, |r| r.row(&l.obs.semantic, l.obs.t_ns).to_vec())
+            })
+            .collect();
         let (frames, mut memories): (Vec<Frame<'_>>, Vec<&mut Memory>) = lanes
             .iter_mut()
-            .zip(&images)
-            .map(|(l, image)| {
+            .zip(images.iter().zip(&risks))
+            .map(|(l, (image, risk))| {
                 let frame = Frame {
+                    risk,
                     image,
                     map: &l.obs.semantic,
                     speed_mps: l

@@ -21,6 +21,7 @@ use crate::dataset::{DatasetError, DatasetOptions, DatasetReader, Observation, T
 use crate::encoder::{self, AutoEncoder, EncoderConfig};
 use crate::nets::values;
 use crate::onnx::{self, TractEncoder};
+use crate::risk::{self, RiskFeatures, RiskState};
 
 /// Frames encoded per forward pass.
 pub const BATCH: usize = 16;
@@ -33,6 +34,9 @@ pub struct Frame<'a> {
     pub map: &'a [u8],
     /// Ego speed, m/s.
     pub speed_mps: f64,
+    /// The risk tracker's floats for the frame ([`crate::risk`]; empty without
+    /// `--risk-features`).
+    pub risk: &'a [f32],
 }
 
 impl<'a> From<&'a Observation> for Frame<'a> {
@@ -41,6 +45,7 @@ impl<'a> From<&'a Observation> for Frame<'a> {
             image: &o.image,
             map: &o.map,
             speed_mps: o.speed_mps,
+            risk: &[],
         }
     }
 }
@@ -56,6 +61,8 @@ pub struct Featurizer {
     pub encoder_sha256: String,
     /// Whether the cube is boosted by the class masks.
     pub attention: bool,
+    /// The risk tracker's inputs after the speed, if any.
+    pub risk: Option<RiskFeatures>,
     harl: Config,
     device: Device,
 }
@@ -83,15 +90,41 @@ impl Featurizer {
             config,
             encoder_sha256,
             attention,
+            risk: None,
             harl,
             device,
         })
     }
 
-    /// Floats per row: the code (pooled to `feature_grid`), the gain grid, then the
-    /// speed.
+    /// The same featurizer with the risk tracker's inputs after the speed.
+    pub fn with_risk(mut self, risk: Option<RiskFeatures>) -> Self {
+        self.risk = risk;
+        self
+    }
+
+    /// A risk tracker for a new episode, when rows carry one's inputs.
+    pub fn risk_state(&self) -> Option<RiskState> {
+        self.risk.map(|k| RiskState::new(k, &self.harl))
+    }
+
+    /// The row's tail after the speed: the frame's risk floats, checked.
+    fn push_risk(&self, f: &Frame<'_>, out: &mut Vec<f32>) -> Result<(), String> {
+        let want = if self.risk.is_some() { risk::DIM } else { 0 };
+        if f.risk.len() != want {
+            return Err(format!(
+                "expected {want} risk inputs for a frame, found {}",
+                f.risk.len()
+            ));
+        }
+        out.extend_from_slice(f.risk);
+        Ok(())
+    }
+
+    /// Floats per row: the code (pooled to `feature_grid`), the gain grid, the speed,
+    /// then the risk inputs if any.
     pub fn dim(&self) -> usize {
-        self.config.feature_code_dim() + self.config.gain_dim() + 1
+        let risk = if self.risk.is_some() { risk::DIM } else { 0 };
+        self.config.feature_code_dim() + self.config.gain_dim() + 1 + risk
     }
 
     /// The gain of each cube cell of a frame: the attention's, or ones for the plain
@@ -129,6 +162,7 @@ impl Featurizer {
                             session.run(f.image, &gain, &mut out)?;
                             self.push_gain_grid(&gain, &mut out);
                             out.push(f.speed_mps as f32);
+                            self.push_risk(f, &mut out)?;
                         }
                         Ok(out)
                     })
@@ -174,6 +208,7 @@ impl Featurizer {
             out.extend_from_slice(&code[i * n..(i + 1) * n]);
             self.push_gain_grid(&gains[i], &mut out);
             out.push(f.speed_mps as f32);
+            out.extend_from_slice(f.risk);
         }
         out
     }
@@ -257,10 +292,15 @@ impl FeatureError {
     }
 }
 
-fn options_key(options: &DatasetOptions, encoder: &EncoderConfig) -> String {
+fn options_key(options: &DatasetOptions, featurizer: &Featurizer) -> String {
     let config = toml::to_string(&options.config).unwrap_or_default();
-    let encoder = toml::to_string(encoder).unwrap_or_default();
-    format!("gap_s={} config={config} encoder={encoder}", options.gap_s)
+    let encoder = toml::to_string(&featurizer.config).unwrap_or_default();
+    let key = format!("gap_s={} config={config} encoder={encoder}", options.gap_s);
+    match featurizer.risk {
+        // Entries without risk inputs keep the key they had before there were any.
+        None => key,
+        Some(r) => format!("{key} risk={} risk_v={}", r.name(), risk::VERSION),
+    }
 }
 
 /// The cache entries of `logs` (built where missing), in order. `progress` hears of
@@ -272,7 +312,7 @@ pub fn entries(
     dir: &Path,
     progress: &mut dyn FnMut(&str, u64),
 ) -> Result<Vec<Meta>, FeatureError> {
-    let opts = options_key(options, &featurizer.config);
+    let opts = options_key(options, featurizer);
     let mut metas = Vec::new();
     for log in logs {
         let name = log.display().to_string();
@@ -315,6 +355,9 @@ fn build_entry(
         writer: &mut writer,
         featurizer,
         queue: Vec::new(),
+        risks: Vec::new(),
+        risk: None,
+        episode: None,
         last: None,
         next_row: 0,
         error: None,
@@ -355,6 +398,12 @@ struct Builder<'a> {
     writer: &'a mut EntryWriter,
     featurizer: &'a Featurizer,
     queue: Vec<Observation>,
+    /// The risk inputs of the queued frames, in order (none without them).
+    risks: Vec<[f32; risk::DIM]>,
+    /// The current episode's risk tracker.
+    risk: Option<RiskState>,
+    /// The episode of the last transition.
+    episode: Option<u64>,
     /// (log time, row) of the newest frame: a transition's state is the previous one's
     /// next state.
     last: Option<(u64, u32)>,
@@ -371,12 +420,20 @@ impl Builder<'_> {
         }
         let row = self.next_row;
         self.next_row += 1;
+        // Frames get rows in log order within an episode: the tracker sees them so.
+        if let Some(r) = self.risk.as_mut() {
+            self.risks.push(r.row(&obs.map, obs.log_time));
+        }
         self.queue.push(obs.clone());
         self.last = Some((obs.log_time, row));
         row
     }
 
     fn push(&mut self, t: Transition, progress: &mut dyn FnMut(u64)) -> Result<(), FeatureError> {
+        if self.episode != Some(t.episode) {
+            self.episode = Some(t.episode);
+            self.risk = self.featurizer.risk_state();
+        }
         let obs = self.row_of(&t.obs);
         let next = if t.terminal {
             obs
@@ -401,7 +458,15 @@ impl Builder<'_> {
         if self.queue.is_empty() {
             return Ok(());
         }
-        let frames: Vec<Frame<'_>> = self.queue.iter().map(Frame::from).collect();
+        let frames: Vec<Frame<'_>> = self
+            .queue
+            .iter()
+            .enumerate()
+            .map(|(i, o)| Frame {
+                risk: self.risks.get(i).map_or(&[], |r| &r[..]),
+                ..Frame::from(o)
+            })
+            .collect();
         let rows = self
             .featurizer
             .rows(&frames)
@@ -411,6 +476,7 @@ impl Builder<'_> {
         }
         progress(self.queue.len() as u64);
         self.queue.clear();
+        self.risks.clear();
         Ok(())
     }
 }

@@ -136,6 +136,9 @@ pub struct PolicyConfig {
     /// Earlier frames stacked into each input (none for policies written before it).
     #[serde(default)]
     pub history: History,
+    /// The risk tracker's inputs in each row (`--risk-features`), if any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub risk_features: Option<crate::risk::RiskFeatures>,
     /// Rewards are multiplied by this before training (IQL reference: 1000 over the
     /// spread of episode returns).
     pub reward_scale: f64,
@@ -332,7 +335,8 @@ fn sim_judge(
     let harl = harl::Config::default();
     let featurizer =
         crate::features::Featurizer::load(&prepared.encoder_dir, prepared.attention, harl.clone())
-            .map_err(FitError::Input)?;
+            .map_err(FitError::Input)?
+            .with_risk(prepared.risk_features);
     let mut policy = crate::eval::Policy::from_parts(config.clone(), featurizer);
     Ok(Box::new(move |actor: &crate::nets::Actor| {
         policy.set_actor(burn::module::Module::valid(actor));
@@ -468,6 +472,8 @@ pub struct Prepared {
     pub encoder_dir: PathBuf,
     /// Whether attention was on.
     pub attention: bool,
+    /// The risk tracker's inputs in the rows, if any.
+    pub risk_features: Option<crate::risk::RiskFeatures>,
     /// The logs.
     pub data: Vec<String>,
     /// Their simulator seeds.
@@ -540,6 +546,7 @@ pub fn fit(
         encoder_sha256: prepared.encoder.1.clone(),
         feature_dim: dim,
         history,
+        risk_features: prepared.risk_features,
         reward_scale,
         data: prepared.data.clone(),
         sim_seeds: prepared.sim_seeds.clone(),

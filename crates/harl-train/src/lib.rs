@@ -22,5 +22,6 @@ pub mod nets;
 pub mod onnx;
 pub mod ope;
 pub mod pretrain;
+pub mod risk;
 pub mod segment;
 pub mod table;

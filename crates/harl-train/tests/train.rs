@@ -21,6 +21,7 @@ use harl_train::fit::{self, FitError, FitOptions, Prepared};
 use harl_train::history::{History, Memory};
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
+use harl_train::risk::RiskFeatures;
 
 const SEED: u64 = 21;
 
@@ -112,6 +113,7 @@ fn prepared(f: &Fixture, attention: bool) -> Prepared {
         encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
         encoder_dir: f.encoder.clone(),
         attention,
+        risk_features: None,
         data: vec![f.log.display().to_string()],
         sim_seeds: vec![SEED],
     }
@@ -248,6 +250,76 @@ fn tract_runs_the_frozen_encoder_as_burn_does() {
 }
 
 #[test]
+fn risk_inputs_in_the_cache_are_the_trackers_run_afresh_on_each_episode() {
+    let _serial = serial();
+    // The rows' risk tail, read back from the cache, against harl's risk tracker run
+    // over each episode's maps in order from a fresh start (what the collision test
+    // does on the maps it renders).
+    let f = fixture();
+    let dataset = DatasetOptions::default();
+    let featurizer = Featurizer::load(&f.encoder, true, dataset.config.clone())
+        .expect("encoder")
+        .with_risk(Some(RiskFeatures::Motion));
+    let plain = Featurizer::load(&f.encoder, true, dataset.config.clone()).expect("encoder");
+    assert_eq!(featurizer.dim(), plain.dim() + harl_train::risk::DIM);
+    let cache = f.dir.join("cache-risk");
+    let metas = features::entries(
+        std::slice::from_ref(&f.log),
+        &featurizer,
+        &dataset,
+        &cache,
+        &mut |_, _| {},
+    )
+    .expect("features");
+    let set = harl_train::cache::FeatureSet::open(&cache, metas).expect("open");
+    let mut frames: Vec<(u64, harl_train::dataset::Observation)> = Vec::new();
+    let file = std::fs::File::open(&f.log).expect("log");
+    DatasetReader::new(&dataset)
+        .read_log(std::io::BufReader::new(file), "log", &mut |t| {
+            if frames
+                .last()
+                .is_none_or(|(_, o)| o.log_time != t.obs.log_time)
+            {
+                frames.push((t.episode, t.obs.clone()));
+            }
+            if !t.terminal {
+                frames.push((t.episode, t.next));
+            }
+        })
+        .expect("read");
+    frames.dedup_by(|b, a| a.1.log_time == b.1.log_time);
+    let d = set.feature_dim;
+    let mut row = vec![0f32; d];
+    let (mut state, mut episode) = (None, None);
+    let (mut flagged, mut checked) = (0, 0);
+    for (i, (e, obs)) in frames.iter().enumerate() {
+        if episode != Some(*e) {
+            episode = Some(*e);
+            state = featurizer.risk_state();
+        }
+        let want = state
+            .as_mut()
+            .expect("a tracker")
+            .row(&obs.map, obs.log_time);
+        set.read_row(i as u64, &mut row).expect("row");
+        assert_eq!(&row[d - want.len()..], &want[..], "frame {i}, episode {e}");
+        flagged += usize::from(want[0] == 1.0);
+        checked += 1;
+    }
+    let rows = set.transitions.iter().map(|t| t.obs.max(t.next)).max();
+    assert_eq!(
+        Some(checked as u64),
+        rows.map(|r| r + 1),
+        "every row checked"
+    );
+    assert!(
+        flagged > 0 && flagged < checked,
+        "c_t is on for {flagged} of {checked} frames"
+    );
+    assert!(set.episodes > 1, "episodes: {}", set.episodes);
+}
+
+#[test]
 fn the_collision_test_sees_the_frames_the_logs_hold() {
     let _serial = serial();
     // The first frame of the fixture's first episode, read back from the labelled log,
@@ -280,6 +352,7 @@ fn the_collision_test_sees_the_frames_the_logs_hold() {
         image: &image,
         map: &obs.semantic,
         speed_mps: logged.speed_mps,
+        risk: &[],
     };
     assert_eq!(
         fz.rows(&[Frame::from(&logged)]).expect("rows"),
@@ -572,6 +645,7 @@ fn probe(policy: &Policy) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
                 image: &image,
                 map: &obs.semantic,
                 speed_mps: speed,
+                risk: &[],
             };
             let action = policy.act(&[frame], &mut [&mut memory]).expect("act")[0];
             let ego_front = sim.world().ego.front_x;

@@ -14,6 +14,7 @@ use harl_train::fit::{self, FitOptions, Prepared};
 use harl_train::history::History;
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
+use harl_train::risk::RiskFeatures;
 use harl_train::segment::augment::Augment;
 use harl_train::segment::train::{self as segment, Progress, SegmentOptions};
 
@@ -161,6 +162,12 @@ enum Command {
         /// Train on the plain cube (no boost by the class masks).
         #[arg(long)]
         no_attention: bool,
+        /// Add harl's risk tracker to each row (c_t, P_t, F_p, F_c, F_h, the nearest
+        /// pedestrian's nearness), run on the frames' maps by the paper's or the
+        /// motion-aware method; the collision test runs the same tracker. Beyond the
+        /// paper.
+        #[arg(long, value_enum)]
+        risk_features: Option<RiskFeatures>,
         /// Continue the run in --out from its last checkpoint.
         #[arg(long)]
         resume: bool,
@@ -274,6 +281,9 @@ enum Command {
         /// Seed of the collision test's episodes.
         #[arg(long, default_value_t = eval::DEFAULT_SEED)]
         eval_seed: u64,
+        /// Every run reads harl's risk tracker too (as for `fit`).
+        #[arg(long, value_enum)]
+        risk_features: Option<RiskFeatures>,
         /// The feature cache (as for `fit`).
         #[arg(long)]
         cache: Option<PathBuf>,
@@ -405,12 +415,13 @@ fn encoder_cmd(data: &[PathBuf], options: &PretrainOptions, gap_s: f64) -> Resul
 fn prepare(
     data: &[PathBuf],
     encoder: &Path,
-    attention: bool,
+    (attention, risk_features): (bool, Option<RiskFeatures>),
     cache: Option<PathBuf>,
     dataset: &DatasetOptions,
 ) -> Result<Prepared, Failure> {
-    let featurizer =
-        Featurizer::load(encoder, attention, dataset.config.clone()).map_err(|e| (e, 2))?;
+    let featurizer = Featurizer::load(encoder, attention, dataset.config.clone())
+        .map_err(|e| (e, 2))?
+        .with_risk(risk_features);
     let dir = cache.unwrap_or_else(harl_train::cache::default_dir);
     let bar = bar(0, "frames");
     bar.set_message("features");
@@ -437,6 +448,7 @@ fn prepare(
         encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
         encoder_dir: encoder.to_path_buf(),
         attention,
+        risk_features,
         data: data.iter().map(|p| p.display().to_string()).collect(),
         sim_seeds,
     })
@@ -446,13 +458,13 @@ fn fit_cmd(
     data: &[PathBuf],
     encoder: &Path,
     options: &FitOptions,
-    attention: bool,
+    inputs: (bool, Option<RiskFeatures>),
     cache: Option<PathBuf>,
     gap_s: f64,
 ) -> Result<(), Failure> {
     options.validate().map_err(|e| (e, 2))?;
     let dataset = dataset_options(gap_s)?;
-    let prepared = prepare(data, encoder, attention, cache, &dataset)?;
+    let prepared = prepare(data, encoder, inputs, cache, &dataset)?;
     let bar = bar(options.steps, "steps");
     bar.set_message(options.algo.name());
     let summary = fit::fit(options, &prepared, &mut |s| {
@@ -480,6 +492,7 @@ fn table_cmd(
     data: &[PathBuf],
     encoder: Option<PathBuf>,
     options: &harl_train::table::TableOptions,
+    risk_features: Option<RiskFeatures>,
     cache: Option<PathBuf>,
     gap_s: f64,
 ) -> Result<(), Failure> {
@@ -517,7 +530,7 @@ fn table_cmd(
         }
     };
     let dataset = dataset_options(gap_s)?;
-    let prepared = prepare(data, &encoder, true, cache, &dataset)?;
+    let prepared = prepare(data, &encoder, (true, risk_features), cache, &dataset)?;
     let started = std::time::Instant::now();
     let rows = harl_train::table::run(options, &prepared, &mut |stage| {
         eprintln!("harl-train: table: {stage}");
@@ -550,7 +563,7 @@ fn ope_cmd(
     let prepared = prepare(
         data,
         &dir.join("encoder"),
-        policy.config.attention,
+        (policy.config.attention, policy.config.risk_features),
         cache,
         &dataset,
     )?;
@@ -761,6 +774,7 @@ fn main() {
             seed,
             uds,
             no_attention,
+            risk_features,
             resume,
             heldout,
             log_every,
@@ -798,7 +812,14 @@ fn main() {
                 accept_by_sim: accept_by_sim.unwrap_or(0),
                 accept_every: accept_every.unwrap_or(if accept_by_sim.is_some() { 100 } else { 1 }),
             };
-            fit_cmd(&data, &encoder, &options, !no_attention, cache, gap_s)
+            fit_cmd(
+                &data,
+                &encoder,
+                &options,
+                (!no_attention, risk_features),
+                cache,
+                gap_s,
+            )
         }
         Command::Table {
             data,
@@ -810,6 +831,7 @@ fn main() {
             uds,
             episodes,
             eval_seed,
+            risk_features,
             cache,
             gap_s,
         } => {
@@ -822,7 +844,7 @@ fn main() {
                 episodes,
                 eval_seed,
             };
-            table_cmd(&data, encoder, &options, cache, gap_s)
+            table_cmd(&data, encoder, &options, risk_features, cache, gap_s)
         }
         Command::Ope {
             policy,
