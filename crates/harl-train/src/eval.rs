@@ -89,16 +89,14 @@ impl Policy {
         })
     }
 
-    /// A policy of `config` around an actor set later ([`Policy::set_actor`]; until
-    /// then a fresh one): a run's policy before it is written (BPPO's acceptance test).
-    pub fn from_parts(config: PolicyConfig, featurizer: Featurizer) -> Self {
-        let device = Device::flex();
-        let actor = Actor::new(config.feature_dim, &device).valid();
+    /// A policy of `config` driving with `actor`: a run's policy before it is written
+    /// (BPPO's acceptance test).
+    pub fn from_parts(config: PolicyConfig, featurizer: Featurizer, actor: Actor) -> Self {
         Self {
             config,
             actor,
             featurizer,
-            device,
+            device: Device::flex(),
         }
     }
 

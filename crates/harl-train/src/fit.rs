@@ -60,6 +60,30 @@ pub struct FitOptions {
     pub accept_every: u64,
 }
 
+impl Default for FitOptions {
+    /// `harl-train fit`'s defaults (its flags take theirs from here): IQL, 100,000
+    /// steps of 256, seed 0, a tenth of the episodes held out, metrics every 1000 steps
+    /// and a checkpoint every 10,000, no history; `out` is empty.
+    fn default() -> Self {
+        Self {
+            algo: AlgoKind::Iql,
+            steps: 100_000,
+            batch_size: 256,
+            seed: 0,
+            uds: None,
+            heldout: 0.1,
+            log_every: 1000,
+            checkpoint_every: 10_000,
+            resume: false,
+            out: PathBuf::new(),
+            history: History::NONE,
+            cql_lagrange: false,
+            accept_by_sim: 0,
+            accept_every: 1,
+        }
+    }
+}
+
 impl FitOptions {
     /// Checks the options before any work (exit 2).
     pub fn validate(&self) -> Result<(), String> {
@@ -337,18 +361,24 @@ fn sim_judge(
         crate::features::Featurizer::load(&prepared.encoder_dir, prepared.attention, harl.clone())
             .map_err(FitError::Input)?
             .with_risk(prepared.risk_features);
-    let mut policy = crate::eval::Policy::from_parts(config.clone(), featurizer);
+    // The policy is built around the first candidate and drives with each next one.
+    let mut parts = Some((config.clone(), featurizer));
+    let mut policy: Option<crate::eval::Policy> = None;
     Ok(Box::new(move |actor: &crate::nets::Actor| {
-        policy.set_actor(burn::module::Module::valid(actor));
+        let actor = burn::module::Module::valid(actor);
+        let policy = match (policy.as_mut(), parts.take()) {
+            (Some(p), _) => {
+                p.set_actor(actor);
+                p
+            }
+            (None, Some((config, featurizer))) => {
+                policy.insert(crate::eval::Policy::from_parts(config, featurizer, actor))
+            }
+            (None, None) => unreachable!("the parts make the policy once"),
+        };
         let settings = crate::eval::all_settings();
-        match crate::eval::run_settings(
-            &policy,
-            &harl,
-            &settings,
-            episodes,
-            ACCEPT_SEED,
-            &mut || (),
-        ) {
+        match crate::eval::run_settings(policy, &harl, &settings, episodes, ACCEPT_SEED, &mut || ())
+        {
             Ok(cells) => crate::eval::mean_success(&cells),
             Err(e) => {
                 eprintln!("harl-train: the acceptance test failed, the candidate is rejected: {e}");

@@ -16,7 +16,6 @@ use std::path::{Path, PathBuf};
 use crate::algo::AlgoKind;
 use crate::eval::{self, Policy, Report};
 use crate::fit::{self, FitError, FitOptions, Prepared};
-use crate::history::History;
 
 /// The table's algorithms, in its order.
 pub const ALGOS: [AlgoKind; 4] = [
@@ -174,15 +173,11 @@ pub fn run(
                     batch_size: options.batch_size,
                     seed: options.seed,
                     uds: (labels == Labels::Uds).then_some(options.uds),
-                    heldout: 0.1,
                     log_every: 1000.min(options.steps.max(1)),
                     checkpoint_every: 1000,
                     resume,
                     out: dir.clone(),
-                    history: History::NONE,
-                    cql_lagrange: false,
-                    accept_by_sim: 0,
-                    accept_every: 1,
+                    ..FitOptions::default()
                 };
                 fit::fit(&o, prepared, &mut |_| ControlFlow::Continue(()))?;
             }

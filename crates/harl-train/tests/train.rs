@@ -129,12 +129,8 @@ fn options(algo: AlgoKind, steps: u64, out: PathBuf) -> FitOptions {
         heldout: 0.2,
         log_every: 25,
         checkpoint_every: 1000,
-        resume: false,
         out,
-        history: History::NONE,
-        cql_lagrange: false,
-        accept_by_sim: 0,
-        accept_every: 1,
+        ..FitOptions::default()
     }
 }
 

@@ -148,13 +148,13 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Gradient steps.
-        #[arg(long, default_value_t = 100_000)]
+        #[arg(long, default_value_t = FitOptions::default().steps)]
         steps: u64,
         /// Transitions per step.
-        #[arg(long, default_value_t = 256)]
+        #[arg(long, default_value_t = FitOptions::default().batch_size)]
         batch_size: usize,
         /// Seed of the networks, the split, UDS and the sampler.
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = FitOptions::default().seed)]
         seed: u64,
         /// UDS baseline: this share of whole episodes relabelled with zero reward.
         #[arg(long, num_args = 0..=1, default_missing_value = "0.5")]
@@ -172,13 +172,13 @@ enum Command {
         #[arg(long)]
         resume: bool,
         /// Share of episodes held out for the TD error.
-        #[arg(long, default_value_t = 0.1)]
+        #[arg(long, default_value_t = FitOptions::default().heldout)]
         heldout: f64,
         /// A metrics line every this many steps.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = FitOptions::default().log_every)]
         log_every: u64,
         /// A checkpoint every this many steps.
-        #[arg(long, default_value_t = 10_000)]
+        #[arg(long, default_value_t = FitOptions::default().checkpoint_every)]
         checkpoint_every: u64,
         /// The feature cache (default: $HARL_CACHE_DIR, $XDG_CACHE_HOME/harl-train or
         /// ~/.cache/harl-train).
