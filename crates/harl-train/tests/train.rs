@@ -95,21 +95,26 @@ fn fixture() -> &'static Fixture {
     })
 }
 
-fn prepared(f: &Fixture, attention: bool) -> Prepared {
-    let dataset = DatasetOptions::default();
-    let featurizer =
-        Featurizer::load(&f.encoder, attention, dataset.config.clone()).expect("encoder");
-    let cache = f.dir.join("cache");
+/// The fixture log's features by `featurizer`, cached in `f.dir/cache`.
+fn feature_set(f: &Fixture, featurizer: &Featurizer, cache: &str) -> harl_train::cache::FeatureSet {
+    let cache = f.dir.join(cache);
     let metas = features::entries(
         std::slice::from_ref(&f.log),
-        &featurizer,
-        &dataset,
+        featurizer,
+        &DatasetOptions::default(),
         &cache,
         &mut |_, _| {},
     )
     .expect("features");
+    harl_train::cache::FeatureSet::open(&cache, metas).expect("open")
+}
+
+fn prepared(f: &Fixture, attention: bool) -> Prepared {
+    let dataset = DatasetOptions::default();
+    let featurizer =
+        Featurizer::load(&f.encoder, attention, dataset.config.clone()).expect("encoder");
     Prepared {
-        set: harl_train::cache::FeatureSet::open(&cache, metas).expect("open"),
+        set: feature_set(f, &featurizer, "cache"),
         encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
         encoder_dir: f.encoder.clone(),
         attention,
@@ -258,16 +263,7 @@ fn risk_inputs_in_the_cache_are_the_trackers_run_afresh_on_each_episode() {
         .with_risk(Some(RiskFeatures::Motion));
     let plain = Featurizer::load(&f.encoder, true, dataset.config.clone()).expect("encoder");
     assert_eq!(featurizer.dim(), plain.dim() + harl_train::risk::DIM);
-    let cache = f.dir.join("cache-risk");
-    let metas = features::entries(
-        std::slice::from_ref(&f.log),
-        &featurizer,
-        &dataset,
-        &cache,
-        &mut |_, _| {},
-    )
-    .expect("features");
-    let set = harl_train::cache::FeatureSet::open(&cache, metas).expect("open");
+    let set = feature_set(f, &featurizer, "cache-risk");
     let mut frames: Vec<(u64, harl_train::dataset::Observation)> = Vec::new();
     let file = std::fs::File::open(&f.log).expect("log");
     DatasetReader::new(&dataset)
