@@ -109,7 +109,7 @@ impl Featurizer {
 
     /// The row's tail after the speed: the frame's risk floats, checked.
     fn push_risk(&self, f: &Frame<'_>, out: &mut Vec<f32>) -> Result<(), String> {
-        let want = if self.risk.is_some() { risk::DIM } else { 0 };
+        let want = self.risk_dim();
         if f.risk.len() != want {
             return Err(format!(
                 "expected {want} risk inputs for a frame, found {}",
@@ -123,8 +123,12 @@ impl Featurizer {
     /// Floats per row: the code (pooled to `feature_grid`), the gain grid, the speed,
     /// then the risk inputs if any.
     pub fn dim(&self) -> usize {
-        let risk = if self.risk.is_some() { risk::DIM } else { 0 };
-        self.config.feature_code_dim() + self.config.gain_dim() + 1 + risk
+        self.config.feature_code_dim() + self.config.gain_dim() + 1 + self.risk_dim()
+    }
+
+    /// Floats of the risk inputs in a row.
+    fn risk_dim(&self) -> usize {
+        if self.risk.is_some() { risk::DIM } else { 0 }
     }
 
     /// The gain of each cube cell of a frame: the attention's, or ones for the plain

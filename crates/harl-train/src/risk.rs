@@ -12,7 +12,6 @@
 //! with each episode; training starts one afresh at each episode's first frame.
 
 use harl::Config;
-use harl::bytes::SharedBytes;
 use harl::map::ClassMap;
 use harl::risk::RiskTracker;
 
@@ -89,10 +88,8 @@ impl RiskState {
 
     /// The next frame of the episode (its map and log time): its [`DIM`] floats.
     pub fn row(&mut self, map: &[u8], t_ns: u64) -> [f32; DIM] {
-        let map = ClassMap {
-            size: self.size,
-            data: SharedBytes::from_vec(map[..self.size * self.size].to_vec()),
-        };
+        let n = self.size;
+        let map = ClassMap::resized(n, n, n, map, n);
         let a = self.tracker.update_at(&map, t_ns as f64 * 1e-9);
         let nearness = harl::distance::estimate(&a.blobs, self.height_m, self.focal_px)
             .map_or(0.0, |d| 1.0 / (1.0 + d.max(0.0) / NEAR_M));
