@@ -7,6 +7,12 @@
 //! Episodes run in lanes side by side so that one encoder pass serves several
 //! simulators; an episode depends only on (setting, seed, index), so the lanes change
 //! nothing but the speed.
+//!
+//! Each finished episode is reported with an [`EpisodeTrace`] (`--trace`): its outcome
+//! and its last 3 s, with the pedestrian a collision hit, so that a user can tell a
+//! flag that came too late from a policy that did not brake on it. [`Driver::ObeyRisk`]
+//! drives on the risk tracker's c_t alone, the rates the labels' flag allows without
+//! any learning.
 
 use std::path::Path;
 
@@ -20,7 +26,7 @@ use crate::features::{Featurizer, Frame};
 use crate::fit::{POLICY_FORMAT, PolicyConfig};
 use crate::history::Memory;
 use crate::nets::{Actor, matrix, values};
-use crate::risk::RiskState;
+use crate::risk::{RiskFeatures, RiskState};
 
 /// Episodes run side by side.
 pub const LANES: usize = 8;
@@ -180,24 +186,216 @@ pub struct Report {
     pub cells: Vec<Cell>,
 }
 
+/// Frames kept before an episode's end for its [`EpisodeTrace`]: 3 s.
+pub const TRACE_FRAMES: usize = 30;
+
+/// One episode of the test as `harl-train eval --trace` writes it: how it ended and,
+/// for a collision, what led to it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct EpisodeTrace {
+    /// `low`, `medium` or `high`.
+    pub traffic: &'static str,
+    /// `partial` or `full`.
+    pub occlusion: &'static str,
+    /// The episode's index under the test's seed.
+    pub index: u64,
+    /// How the scripted pedestrian behaves (`visible_then_hidden`, `hidden`).
+    pub scripted: &'static str,
+    /// `success`, `collision` or `timeout`.
+    pub outcome: &'static str,
+    /// Frames driven.
+    pub frames: u32,
+    /// As in [`Cell`], this episode's.
+    pub stopping_distance_m: Option<f64>,
+    /// Smallest gap between the ego and the scripted pedestrian, m.
+    pub min_distance_m: f64,
+    /// Share of the frames on which the policy's risk tracker had c_t on (None when the
+    /// policy reads no tracker).
+    pub unsafe_share: Option<f64>,
+    /// The pedestrian hit: its id and whether it was the scripted one.
+    pub hit: Option<Hit>,
+    /// The last frames, oldest first (up to [`TRACE_FRAMES`]).
+    pub last: Vec<TraceStep>,
+}
+
+/// The pedestrian a collision hit.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Hit {
+    /// Its actor id.
+    pub id: u32,
+    /// The scenario's scripted crossing pedestrian.
+    pub scripted: bool,
+}
+
+/// One frame of an [`EpisodeTrace`].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct TraceStep {
+    /// s since the episode's start.
+    pub t_s: f64,
+    /// The ego's true speed, m/s.
+    pub speed_mps: f64,
+    /// The policy's action on this frame.
+    pub action: f64,
+    /// The tracker's c_t on this frame (None without risk inputs).
+    pub c_t: Option<bool>,
+    /// The hit pedestrian on this frame (collisions only): pixels of it the map shows,
+    /// gap ahead of the ego's front (m), lateral position (m), on the road.
+    pub hit_pixels: Option<u32>,
+    /// See `hit_pixels`.
+    pub hit_ahead_m: Option<f64>,
+    /// See `hit_pixels`.
+    pub hit_y_m: Option<f64>,
+    /// See `hit_pixels`.
+    pub hit_on_road: Option<bool>,
+}
+
+/// A frame as the lane keeps it until the episode ends.
+struct Kept {
+    step: TraceStep,
+    pedestrians: Vec<(u32, u32, [f64; 3], bool)>,
+    front_x: f64,
+}
+
 struct Lane {
     sim: Sim,
     obs: harl::sim::Observation,
     memory: Memory,
     /// The episode's risk tracker, when the policy reads one.
     risk: Option<RiskState>,
+    index: u64,
+    kept: std::collections::VecDeque<Kept>,
+    unsafe_frames: u32,
 }
 
-/// Runs `episodes` episodes of `setting` with `seed`; `progress` hears of each episode.
+impl Lane {
+    /// Remembers the frame the policy just acted on.
+    fn keep(&mut self, action: f64, c_t: Option<bool>) {
+        if self.kept.len() == TRACE_FRAMES {
+            self.kept.pop_front();
+        }
+        self.unsafe_frames += u32::from(c_t == Some(true));
+        let o = &self.obs;
+        self.kept.push_back(Kept {
+            step: TraceStep {
+                t_s: o.t_ns as f64 * 1e-9,
+                speed_mps: o.ego.speed,
+                action,
+                c_t,
+                hit_pixels: None,
+                hit_ahead_m: None,
+                hit_y_m: None,
+                hit_on_road: None,
+            },
+            pedestrians: o
+                .actors
+                .iter()
+                .filter(|a| a.kind == harl::sim::episode::ActorKind::Pedestrian)
+                .map(|a| (a.id, a.visible_pixels, a.position, a.on_road))
+                .collect(),
+            front_x: o.ego.front_x,
+        });
+    }
+
+    /// The finished episode's trace.
+    fn trace(&self, setting: Setting, outcome: Outcome) -> EpisodeTrace {
+        let stats = self.sim.stats();
+        let hit = self.obs.collided.map(|id| Hit {
+            id,
+            scripted: self.obs.actors.iter().any(|a| a.id == id && a.scripted),
+        });
+        let last = self
+            .kept
+            .iter()
+            .map(|k| {
+                let mut step = k.step;
+                if let Some(h) = hit
+                    && let Some(&(_, px, pos, road)) = k.pedestrians.iter().find(|p| p.0 == h.id)
+                {
+                    step.hit_pixels = Some(px);
+                    step.hit_ahead_m = Some(pos[0] - k.front_x);
+                    step.hit_y_m = Some(pos[1]);
+                    step.hit_on_road = Some(road);
+                }
+                step
+            })
+            .collect();
+        let frames = self.obs.frame;
+        EpisodeTrace {
+            traffic: setting.traffic.name(),
+            occlusion: setting.occlusion.name(),
+            index: self.index,
+            scripted: self.sim.info().scripted.name(),
+            outcome: outcome.name(),
+            frames,
+            stopping_distance_m: stats.stopping_distance_m,
+            min_distance_m: stats.min_distance_m,
+            unsafe_share: self
+                .risk
+                .as_ref()
+                .map(|_| f64::from(self.unsafe_frames) / f64::from(frames.max(1))),
+            hit,
+            last,
+        }
+    }
+}
+
+/// Who drives the test.
+#[derive(Clone, Copy)]
+pub enum Driver<'a> {
+    /// A trained policy.
+    Policy(&'a Policy),
+    /// No learning: full braking while the risk tracker of this method has c_t on, else
+    /// towards the speed limit. What a policy that learnt the labels' safety flag
+    /// perfectly would do, so its rates are what the labels allow.
+    ObeyRisk(RiskFeatures),
+}
+
+/// The speed the [`Driver::ObeyRisk`] driver keeps while c_t is off, m/s (the
+/// simulator's limit).
+const OBEY_CRUISE_MPS: f64 = 30.0 / 3.6;
+
+impl Driver<'_> {
+    fn memory(&self) -> Memory {
+        match self {
+            Self::Policy(p) => p.memory(),
+            Self::ObeyRisk(_) => Memory::new(crate::history::History::NONE),
+        }
+    }
+
+    fn risk_state(&self, harl: &Config) -> Option<RiskState> {
+        match self {
+            Self::Policy(p) => p.featurizer.risk_state(),
+            Self::ObeyRisk(kind) => Some(RiskState::new(*kind, harl)),
+        }
+    }
+}
+
+/// Runs `episodes` episodes of `setting` with `seed`; `progress` hears of each episode
+/// as it ends, with its trace.
 pub fn run_setting(
     policy: &Policy,
     harl: &Config,
     setting: Setting,
     episodes: u64,
     seed: u64,
-    progress: &mut dyn FnMut(),
+    progress: &mut dyn FnMut(&EpisodeTrace),
 ) -> Result<Cell, String> {
     run_setting_in_lanes(policy, harl, setting, episodes, seed, LANES, progress)
+}
+
+/// [`run_driver`] for each of `settings`, in order, [`LANES`] episodes side by side.
+pub fn run_driver_settings(
+    driver: Driver<'_>,
+    harl: &Config,
+    settings: &[Setting],
+    episodes: u64,
+    seed: u64,
+    progress: &mut dyn FnMut(&EpisodeTrace),
+) -> Result<Vec<Cell>, String> {
+    settings
+        .iter()
+        .map(|&s| run_driver(driver, harl, s, episodes, seed, LANES, &mut *progress))
+        .collect()
 }
 
 /// [`run_setting`] for each of `settings`, in order.
@@ -207,7 +405,7 @@ pub fn run_settings(
     settings: &[Setting],
     episodes: u64,
     seed: u64,
-    progress: &mut dyn FnMut(),
+    progress: &mut dyn FnMut(&EpisodeTrace),
 ) -> Result<Vec<Cell>, String> {
     settings
         .iter()
@@ -229,7 +427,28 @@ pub fn run_setting_in_lanes(
     episodes: u64,
     seed: u64,
     lanes: usize,
-    progress: &mut dyn FnMut(),
+    progress: &mut dyn FnMut(&EpisodeTrace),
+) -> Result<Cell, String> {
+    run_driver(
+        Driver::Policy(policy),
+        harl,
+        setting,
+        episodes,
+        seed,
+        lanes,
+        progress,
+    )
+}
+
+/// [`run_setting_in_lanes`] for any [`Driver`].
+pub fn run_driver(
+    driver: Driver<'_>,
+    harl: &Config,
+    setting: Setting,
+    episodes: u64,
+    seed: u64,
+    lanes: usize,
+    progress: &mut dyn FnMut(&EpisodeTrace),
 ) -> Result<Cell, String> {
     let width = lanes.max(1) as u64;
     let options = ScenarioOptions {
@@ -246,8 +465,11 @@ pub fn run_setting_in_lanes(
         Lane {
             sim,
             obs,
-            memory: policy.memory(),
-            risk: policy.featurizer.risk_state(),
+            memory: driver.memory(),
+            risk: driver.risk_state(harl),
+            index: i,
+            kept: std::collections::VecDeque::with_capacity(TRACE_FRAMES),
+            unsafe_frames: 0,
         }
     };
     while next < episodes.min(width) {
@@ -255,17 +477,6 @@ pub fn run_setting_in_lanes(
         next += 1;
     }
     while !lanes.is_empty() {
-        let images: Vec<Vec<f32>> = lanes
-            .iter()
-            .map(|l| {
-                let grey = Grey {
-                    width: harl::sim::camera::SIZE,
-                    height: harl::sim::camera::SIZE,
-                    data: l.obs.image.clone(),
-                };
-                normalised_input(&grey, model.input_size as usize, model)
-            })
-            .collect();
         let risks: Vec<Vec<f32>> = lanes
             .iter_mut()
             .map(|l| {
@@ -274,29 +485,26 @@ pub fn run_setting_in_lanes(
                     .map_or_else(Vec::new, |r| r.row(&l.obs.semantic, l.obs.t_ns).to_vec())
             })
             .collect();
-        let (frames, mut memories): (Vec<Frame<'_>>, Vec<&mut Memory>) = lanes
-            .iter_mut()
-            .zip(images.iter().zip(&risks))
-            .map(|(l, (image, risk))| {
-                let frame = Frame {
-                    risk,
-                    image,
-                    map: &l.obs.semantic,
-                    speed_mps: l
-                        .obs
-                        .speed_samples
-                        .last()
-                        .map_or(l.obs.ego.speed, |s| s.speed_mps),
-                };
-                (frame, &mut l.memory)
-            })
-            .unzip();
-        let actions = policy.act(&frames, &mut memories)?;
-        drop((frames, memories));
+        let actions = match driver {
+            Driver::Policy(policy) => policy_actions(policy, model, &mut lanes, &risks)?,
+            Driver::ObeyRisk(_) => lanes
+                .iter()
+                .zip(&risks)
+                .map(|(l, r)| {
+                    if r[0] > 0.5 {
+                        -1.0
+                    } else {
+                        (0.15 + 0.45 * (OBEY_CRUISE_MPS - l.obs.ego.speed)).clamp(-0.5, 1.0)
+                    }
+                })
+                .collect(),
+        };
         // Every lane steps on its own action; finished lanes are then replaced by the
         // next episodes in order, or dropped once none are left.
         let mut done = Vec::new();
         for (i, lane) in lanes.iter_mut().enumerate() {
+            // c_t is the row's first float (risk::RiskState::row).
+            lane.keep(actions[i], risks[i].first().map(|&c| c > 0.5));
             lane.obs = lane.sim.step(actions[i]);
             if let Some(outcome) = lane.obs.outcome {
                 match outcome {
@@ -305,7 +513,7 @@ pub fn run_setting_in_lanes(
                     Outcome::Timeout => timeout += 1,
                 }
                 stops.extend(lane.sim.stats().stopping_distance_m);
-                progress();
+                progress(&lane.trace(setting, outcome));
                 done.push(i);
             }
         }
@@ -336,6 +544,44 @@ pub fn run_setting_in_lanes(
             Some(stops.iter().sum::<f64>() / stops.len() as f64)
         },
     })
+}
+
+/// The policy's actions for the lanes' frames (one encoder pass for all of them).
+fn policy_actions(
+    policy: &Policy,
+    model: &harl::config::Model,
+    lanes: &mut [Lane],
+    risks: &[Vec<f32>],
+) -> Result<Vec<f64>, String> {
+    let images: Vec<Vec<f32>> = lanes
+        .iter()
+        .map(|l| {
+            let grey = Grey {
+                width: harl::sim::camera::SIZE,
+                height: harl::sim::camera::SIZE,
+                data: l.obs.image.clone(),
+            };
+            normalised_input(&grey, model.input_size as usize, model)
+        })
+        .collect();
+    let (frames, mut memories): (Vec<Frame<'_>>, Vec<&mut Memory>) = lanes
+        .iter_mut()
+        .zip(images.iter().zip(risks))
+        .map(|(l, (image, risk))| {
+            let frame = Frame {
+                risk,
+                image,
+                map: &l.obs.semantic,
+                speed_mps: l
+                    .obs
+                    .speed_samples
+                    .last()
+                    .map_or(l.obs.ego.speed, |s| s.speed_mps),
+            };
+            (frame, &mut l.memory)
+        })
+        .unzip();
+    policy.act(&frames, &mut memories)
 }
 
 /// The table of a report, one line per setting, rates in percent.
@@ -381,4 +627,52 @@ pub fn all_settings() -> Vec<Setting> {
         }
     }
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_obey_risk_driver_brakes_exactly_while_c_t_is_on() {
+        let harl = Config::default();
+        let setting = Setting {
+            traffic: Traffic::Low,
+            occlusion: Occlusion::Full,
+        };
+        let mut traces = Vec::new();
+        let cell = run_driver(
+            Driver::ObeyRisk(RiskFeatures::Motion),
+            &harl,
+            setting,
+            3,
+            7_000_001,
+            LANES,
+            &mut |t| traces.push(t.clone()),
+        )
+        .expect("the test runs");
+        assert_eq!(traces.len(), 3);
+        assert!((cell.success + cell.collision + cell.timeout - 1.0).abs() < 1e-9);
+        let mut on = 0;
+        for t in &traces {
+            let share = t.unsafe_share.expect("the driver reads a tracker");
+            assert!((0.0..=1.0).contains(&share), "{t:?}");
+            for s in &t.last {
+                match s.c_t {
+                    Some(true) => {
+                        on += 1;
+                        assert_eq!(s.action, -1.0, "{s:?}");
+                    }
+                    Some(false) => assert!(s.action > -1.0, "{s:?}"),
+                    None => panic!("no c_t recorded: {s:?}"),
+                }
+            }
+        }
+        // The occluded crossing ahead turns c_t on in every episode's approach.
+        assert!(
+            traces.iter().all(|t| t.unsafe_share > Some(0.0)),
+            "{traces:?}"
+        );
+        assert!(on > 0);
+    }
 }

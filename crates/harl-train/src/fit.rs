@@ -58,6 +58,10 @@ pub struct FitOptions {
     pub accept_by_sim: u64,
     /// BPPO: improvement steps between two acceptance decisions.
     pub accept_every: u64,
+    /// IQL: the expectile of the value regression.
+    pub expectile: f64,
+    /// IQL: the inverse temperature of the advantage weights.
+    pub temperature: f64,
 }
 
 impl Default for FitOptions {
@@ -80,6 +84,8 @@ impl Default for FitOptions {
             cql_lagrange: false,
             accept_by_sim: 0,
             accept_every: 1,
+            expectile: Hyper::default().expectile,
+            temperature: Hyper::default().temperature,
         }
     }
 }
@@ -106,6 +112,18 @@ impl FitOptions {
         }
         if self.log_every == 0 || self.checkpoint_every == 0 {
             return Err("--log-every and --checkpoint-every: expected at least 1".into());
+        }
+        if !(self.expectile > 0.0 && self.expectile < 1.0) {
+            return Err(format!(
+                "--expectile: expected a number in (0, 1), found {}",
+                self.expectile
+            ));
+        }
+        if !(self.temperature > 0.0 && self.temperature.is_finite()) {
+            return Err(format!(
+                "--temperature: expected a positive number, found {}",
+                self.temperature
+            ));
         }
         self.history.validate()
     }
@@ -377,8 +395,14 @@ fn sim_judge(
             (None, None) => unreachable!("the parts make the policy once"),
         };
         let settings = crate::eval::all_settings();
-        match crate::eval::run_settings(policy, &harl, &settings, episodes, ACCEPT_SEED, &mut || ())
-        {
+        match crate::eval::run_settings(
+            policy,
+            &harl,
+            &settings,
+            episodes,
+            ACCEPT_SEED,
+            &mut |_| (),
+        ) {
             Ok(cells) => crate::eval::mean_success(&cells),
             Err(e) => {
                 eprintln!("harl-train: the acceptance test failed, the candidate is rejected: {e}");
@@ -555,6 +579,8 @@ pub fn fit(
     };
     let mut hyper = Hyper {
         steps: options.steps,
+        expectile: options.expectile,
+        temperature: options.temperature,
         ..Hyper::default()
     };
     hyper.cql.lagrange = options.cql_lagrange;
@@ -841,6 +867,28 @@ mod tests {
             1
         );
         assert!(split(1, 1, 0.1, None).heldout.iter().all(|&h| !h));
+    }
+
+    #[test]
+    fn iql_settings_out_of_range_are_refused() {
+        FitOptions::default().validate().unwrap();
+        for (expectile, temperature, flag) in [
+            (1.0, 3.0, "--expectile"),
+            (0.0, 3.0, "--expectile"),
+            (f64::NAN, 3.0, "--expectile"),
+            (0.7, 0.0, "--temperature"),
+            (0.7, f64::INFINITY, "--temperature"),
+        ] {
+            let o = FitOptions {
+                expectile,
+                temperature,
+                ..FitOptions::default()
+            };
+            assert!(
+                o.validate().unwrap_err().starts_with(flag),
+                "{expectile} {temperature}"
+            );
+        }
     }
 
     #[test]

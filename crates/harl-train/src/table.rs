@@ -197,7 +197,7 @@ pub fn run(
                     &eval::all_settings(),
                     options.episodes,
                     options.eval_seed,
-                    &mut || (),
+                    &mut |_| (),
                 )
                 .map_err(FitError::Io)?;
                 let report = Report {

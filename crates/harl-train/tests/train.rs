@@ -735,11 +735,38 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
         occlusion: Occlusion::Partial,
     };
     let run = |lanes| {
-        eval::run_setting_in_lanes(&policy, &harl, setting, 9, 5_000_011, lanes, &mut || {})
-            .expect("collision test")
+        let mut traces = Vec::new();
+        let cell =
+            eval::run_setting_in_lanes(&policy, &harl, setting, 9, 5_000_011, lanes, &mut |t| {
+                traces.push(t.clone())
+            })
+            .expect("collision test");
+        traces.sort_by_key(|t| t.index);
+        (cell, traces)
     };
-    let (side_by_side, alone) = (run(8), run(1));
+    let ((side_by_side, traces), (alone, alone_traces)) = (run(8), run(1));
     assert_eq!(side_by_side, alone);
+    // The traces (--trace) are the episodes' own too, one per episode, and add up to
+    // the cell.
+    assert_eq!(traces, alone_traces);
+    assert_eq!(
+        traces.iter().map(|t| t.index).collect::<Vec<_>>(),
+        (0..9).collect::<Vec<_>>()
+    );
+    let share = |outcome| traces.iter().filter(|t| t.outcome == outcome).count() as f64 / 9.0;
+    assert_eq!(share("success"), side_by_side.success);
+    assert_eq!(share("collision"), side_by_side.collision);
+    for t in &traces {
+        assert!(
+            !t.last.is_empty() && t.last.len() <= eval::TRACE_FRAMES,
+            "{t:?}"
+        );
+        assert!(t.last.windows(2).all(|w| w[0].t_s < w[1].t_s), "{t:?}");
+        assert_eq!(t.hit.is_some(), t.outcome == "collision", "{t:?}");
+        if t.hit.is_some() {
+            assert!(t.last.iter().all(|s| s.hit_ahead_m.is_some()), "{t:?}");
+        }
+    }
     assert_eq!(
         ((side_by_side.success + side_by_side.collision + side_by_side.timeout) * 9.0).round(),
         9.0
@@ -856,6 +883,30 @@ fn bad_input_gets_one_line_and_the_documented_status() {
     ]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--uds"), "{err}");
+    // An IQL expectile outside (0, 1): exit 2, naming the flag.
+    let (code, err) = harl_train(&[
+        "fit",
+        "--algo",
+        "iql",
+        "--data",
+        &s(&f.log),
+        "--encoder",
+        &s(&f.encoder),
+        "--out",
+        &s(&out),
+        "--expectile",
+        "1.5",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("--expectile") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written for a refused run");
+    // The collision test needs a policy or --obey-risk: exit 2.
+    let (code, err) = harl_train(&["eval", "--episodes", "1"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("--policy"), "{err}");
     // A policy directory of another format: exit 2, saying so.
     let policy = f.dir.join("bad-policy");
     fit::fit(

@@ -204,12 +204,28 @@ enum Command {
         /// with --accept-by-sim).
         #[arg(long, value_name = "K")]
         accept_every: Option<u64>,
+        /// IQL: the expectile of the value regression (the reference's 0.7; higher
+        /// values the data's better actions more).
+        #[arg(long, default_value_t = FitOptions::default().expectile)]
+        expectile: f64,
+        /// IQL: the inverse temperature of the advantage weights (the reference's 3.0;
+        /// higher imitates only the best actions).
+        #[arg(long, default_value_t = FitOptions::default().temperature)]
+        temperature: f64,
     },
     /// The collision test: the policy drives the simulator.
     Eval {
         /// The policy's directory (`harl-train fit --out`).
-        #[arg(long)]
-        policy: PathBuf,
+        #[arg(
+            long,
+            required_unless_present = "obey_risk",
+            conflicts_with = "obey_risk"
+        )]
+        policy: Option<PathBuf>,
+        /// No policy: brake fully while this method's risk tracker has c_t on, else
+        /// drive at the speed limit (what the labels' safety flag alone allows).
+        #[arg(long, value_enum, value_name = "METHOD")]
+        obey_risk: Option<RiskFeatures>,
         /// Episodes per setting.
         #[arg(long, default_value_t = 100)]
         episodes: u64,
@@ -225,6 +241,10 @@ enum Command {
         /// Write the results as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Write one JSON line per episode: its setting, index and outcome, and its
+        /// last 3 s (speed, action, c_t; for a collision, the pedestrian hit).
+        #[arg(long, value_name = "FILE")]
+        trace: Option<PathBuf>,
     },
     /// Off-policy evaluation: fitted Q evaluation of a policy on labelled logs.
     Ope {
@@ -591,19 +611,35 @@ fn ope_cmd(
 }
 
 fn eval_cmd(
-    dir: &Path,
+    driver: (Option<&Path>, Option<RiskFeatures>),
     episodes: u64,
     traffic: &[Traffic],
     occlusion: &[Occlusion],
     seed: u64,
     json: Option<&Path>,
+    trace: Option<&Path>,
 ) -> Result<(), Failure> {
     if episodes == 0 {
         return Err(("--episodes: expected at least 1".into(), 2));
     }
     let harl = harl::Config::default();
-    let policy = Policy::load(dir, harl.clone()).map_err(|e| (e, 2))?;
-    eval::check_seed(&policy.config, seed, dir).map_err(|e| (e, 2))?;
+    let (dir, obey) = driver;
+    let policy = match dir {
+        Some(dir) => {
+            let policy = Policy::load(dir, harl.clone()).map_err(|e| (e, 2))?;
+            eval::check_seed(&policy.config, seed, dir).map_err(|e| (e, 2))?;
+            Some(policy)
+        }
+        None => None,
+    };
+    let (driver, name) = match (&policy, dir, obey) {
+        (Some(p), Some(dir), _) => (eval::Driver::Policy(p), dir.display().to_string()),
+        (None, _, Some(kind)) => (
+            eval::Driver::ObeyRisk(kind),
+            format!("obey-risk {}", kind.name()),
+        ),
+        _ => return Err(("expected --policy or --obey-risk".into(), 2)),
+    };
     let settings: Vec<Setting> = eval::all_settings()
         .into_iter()
         .filter(|s| traffic.is_empty() || traffic.contains(&s.traffic))
@@ -612,13 +648,21 @@ fn eval_cmd(
     let bar = bar(episodes * settings.len() as u64, "episodes");
     bar.set_message("collision test");
     let started = std::time::Instant::now();
-    let cells = eval::run_settings(&policy, &harl, &settings, episodes, seed, &mut || {
-        bar.inc(1)
+    let mut lines = Vec::new();
+    let cells = eval::run_driver_settings(driver, &harl, &settings, episodes, seed, &mut |t| {
+        bar.inc(1);
+        if trace.is_some() {
+            lines.extend(serde_json::to_vec(t).expect("a trace serialises"));
+            lines.push(b'\n');
+        }
     })
-    .map_err(|e| (format!("{}: {e}", dir.display()), 1))?;
+    .map_err(|e| (format!("{name}: {e}"), 1))?;
     bar.finish_and_clear();
+    if let Some(path) = trace {
+        fit::write_atomic(path, &lines).map_err(|e| (e.to_string(), e.exit_code()))?;
+    }
     let report = Report {
-        policy: dir.display().to_string(),
+        policy: name.clone(),
         seed,
         cells,
     };
@@ -628,8 +672,7 @@ fn eval_cmd(
         fit::write_atomic(path, &text).map_err(|e| (e.to_string(), e.exit_code()))?;
     }
     println!(
-        "harl-train: eval of {}: {} episodes in {} settings, {:.0} s",
-        dir.display(),
+        "harl-train: eval of {name}: {} episodes in {} settings, {:.0} s",
         episodes * settings.len() as u64,
         settings.len(),
         started.elapsed().as_secs_f64()
@@ -786,6 +829,8 @@ fn main() {
             cql_lagrange,
             accept_by_sim,
             accept_every,
+            expectile,
+            temperature,
         } => {
             let options = FitOptions {
                 algo: match algo {
@@ -811,6 +856,8 @@ fn main() {
                 cql_lagrange,
                 accept_by_sim: accept_by_sim.unwrap_or(0),
                 accept_every: accept_every.unwrap_or(if accept_by_sim.is_some() { 100 } else { 1 }),
+                expectile,
+                temperature,
             };
             fit_cmd(
                 &data,
@@ -864,18 +911,21 @@ fn main() {
         }
         Command::Eval {
             policy,
+            obey_risk,
             episodes,
             traffic,
             occlusion,
             seed,
             json,
+            trace,
         } => eval_cmd(
-            &policy,
+            (policy.as_deref(), obey_risk),
             episodes,
             &traffic,
             &occlusion,
             seed,
             json.as_deref(),
+            trace.as_deref(),
         ),
     };
     if let Err((message, code)) = result {
