@@ -1,0 +1,60 @@
+#!/usr/bin/env python3
+"""How well off-policy evaluation ranks policies: Spearman's rank correlation between
+`harl-train ope --json` estimates and `harl-train eval --json` mean success rates.
+
+    python3 tools/ope_rank.py NAME=OPE.json,EVAL.json [NAME=OPE.json,EVAL.json ...]
+
+Prints one line per policy (estimate, its 95 % interval, mean success over the eval's
+settings) and the correlation over all of them (tied values share their mean rank).
+"""
+
+import json
+import sys
+
+
+def ranks(values):
+    order = sorted(range(len(values)), key=lambda i: values[i])
+    r = [0.0] * len(values)
+    i = 0
+    while i < len(order):
+        j = i
+        while j + 1 < len(order) and values[order[j + 1]] == values[order[i]]:
+            j += 1
+        for k in range(i, j + 1):
+            r[order[k]] = (i + j) / 2 + 1
+        i = j + 1
+    return r
+
+
+def pearson(a, b):
+    n = len(a)
+    ma, mb = sum(a) / n, sum(b) / n
+    cov = sum((x - ma) * (y - mb) for x, y in zip(a, b))
+    va = sum((x - ma) ** 2 for x in a) ** 0.5
+    vb = sum((y - mb) ** 2 for y in b) ** 0.5
+    return cov / (va * vb) if va and vb else float("nan")
+
+
+def main():
+    rows = []
+    for arg in sys.argv[1:]:
+        name, _, files = arg.partition("=")
+        ope_path, _, eval_path = files.partition(",")
+        if not eval_path:
+            sys.exit(f"ope_rank: {arg}: expected NAME=OPE.json,EVAL.json")
+        with open(ope_path) as f:
+            ope = json.load(f)
+        with open(eval_path) as f:
+            cells = json.load(f)["cells"]
+        success = sum(c["success"] for c in cells) / len(cells)
+        rows.append((name, ope["estimate"], ope["low"], ope["high"], success))
+    if len(rows) < 3:
+        sys.exit("ope_rank: expected at least three policies")
+    for name, est, lo, hi, success in sorted(rows, key=lambda r: r[4]):
+        print(f"{name:24s} FQE {est:8.3f} [{lo:8.3f}, {hi:8.3f}]  success {100 * success:5.1f} %")
+    rho = pearson(ranks([r[1] for r in rows]), ranks([r[4] for r in rows]))
+    print(f"Spearman rank correlation over {len(rows)} policies: {rho:.3f}")
+
+
+if __name__ == "__main__":
+    main()
