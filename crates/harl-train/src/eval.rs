@@ -407,10 +407,14 @@ pub fn run_settings(
     seed: u64,
     progress: &mut dyn FnMut(&EpisodeTrace),
 ) -> Result<Vec<Cell>, String> {
-    settings
-        .iter()
-        .map(|&s| run_setting(policy, harl, s, episodes, seed, &mut *progress))
-        .collect()
+    run_driver_settings(
+        Driver::Policy(policy),
+        harl,
+        settings,
+        episodes,
+        seed,
+        progress,
+    )
 }
 
 /// The mean success rate over `cells` (0 for none).

@@ -867,36 +867,29 @@ fn bad_input_gets_one_line_and_the_documented_status() {
         err.contains("config.toml") && err.trim().lines().count() == 1,
         "{err}"
     );
+    // An IQL fit on the fixture with one flag more.
+    let iql_with = |flag: &str, value: &str| {
+        let (log, encoder, out) = (s(&f.log), s(&f.encoder), s(&out));
+        harl_train(&[
+            "fit",
+            "--algo",
+            "iql",
+            "--data",
+            &log,
+            "--encoder",
+            &encoder,
+            "--out",
+            &out,
+            flag,
+            value,
+        ])
+    };
     // A UDS share outside [0, 1]: exit 2.
-    let (code, err) = harl_train(&[
-        "fit",
-        "--algo",
-        "iql",
-        "--data",
-        &s(&f.log),
-        "--encoder",
-        &s(&f.encoder),
-        "--out",
-        &s(&out),
-        "--uds",
-        "1.5",
-    ]);
+    let (code, err) = iql_with("--uds", "1.5");
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--uds"), "{err}");
     // An IQL expectile outside (0, 1): exit 2, naming the flag.
-    let (code, err) = harl_train(&[
-        "fit",
-        "--algo",
-        "iql",
-        "--data",
-        &s(&f.log),
-        "--encoder",
-        &s(&f.encoder),
-        "--out",
-        &s(&out),
-        "--expectile",
-        "1.5",
-    ]);
+    let (code, err) = iql_with("--expectile", "1.5");
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("--expectile") && err.trim().lines().count() == 1,
