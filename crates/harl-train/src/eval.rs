@@ -345,14 +345,10 @@ pub enum Driver<'a> {
     /// A trained policy.
     Policy(&'a Policy),
     /// No learning: full braking while the risk tracker of this method has c_t on, else
-    /// towards the speed limit. What a policy that learnt the labels' safety flag
+    /// towards the episode's speed limit. What a policy that learnt the labels' safety flag
     /// perfectly would do, so its rates are what the labels allow.
     ObeyRisk(RiskFeatures),
 }
-
-/// The speed the [`Driver::ObeyRisk`] driver keeps while c_t is off, m/s (the
-/// simulator's limit).
-const OBEY_CRUISE_MPS: f64 = 30.0 / 3.6;
 
 impl Driver<'_> {
     fn memory(&self) -> Memory {
@@ -370,19 +366,6 @@ impl Driver<'_> {
     }
 }
 
-/// Runs `episodes` episodes of `setting` with `seed`; `progress` hears of each episode
-/// as it ends, with its trace.
-pub fn run_setting(
-    policy: &Policy,
-    harl: &Config,
-    setting: Setting,
-    episodes: u64,
-    seed: u64,
-    progress: &mut dyn FnMut(&EpisodeTrace),
-) -> Result<Cell, String> {
-    run_setting_in_lanes(policy, harl, setting, episodes, seed, LANES, progress)
-}
-
 /// [`run_driver`] for each of `settings`, in order, [`LANES`] episodes side by side.
 pub fn run_driver_settings(
     driver: Driver<'_>,
@@ -398,7 +381,7 @@ pub fn run_driver_settings(
         .collect()
 }
 
-/// [`run_setting`] for each of `settings`, in order.
+/// [`run_driver_settings`] with a trained policy (the fit's acceptance test, the table).
 pub fn run_settings(
     policy: &Policy,
     harl: &Config,
@@ -422,29 +405,9 @@ pub fn mean_success(cells: &[Cell]) -> f64 {
     cells.iter().map(|c| c.success).sum::<f64>() / cells.len().max(1) as f64
 }
 
-/// [`run_setting`] with `lanes` episodes side by side (the result does not depend on
-/// it: a test holds it).
-pub fn run_setting_in_lanes(
-    policy: &Policy,
-    harl: &Config,
-    setting: Setting,
-    episodes: u64,
-    seed: u64,
-    lanes: usize,
-    progress: &mut dyn FnMut(&EpisodeTrace),
-) -> Result<Cell, String> {
-    run_driver(
-        Driver::Policy(policy),
-        harl,
-        setting,
-        episodes,
-        seed,
-        lanes,
-        progress,
-    )
-}
-
-/// [`run_setting_in_lanes`] for any [`Driver`].
+/// Runs `episodes` episodes of `setting` with `seed` driven by `driver`, `lanes` of them
+/// side by side (the result does not depend on it: a test holds it); `progress` hears
+/// of each episode as it ends, with its trace.
 pub fn run_driver(
     driver: Driver<'_>,
     harl: &Config,
@@ -489,16 +452,19 @@ pub fn run_driver(
                     .map_or_else(Vec::new, |r| r.row(&l.obs.semantic, l.obs.t_ns).to_vec())
             })
             .collect();
+        // c_t is the row's first float (risk::RiskState::row); None without a tracker.
+        let c_t: Vec<Option<bool>> = risks.iter().map(|r| r.first().map(|&c| c > 0.5)).collect();
         let actions = match driver {
             Driver::Policy(policy) => policy_actions(policy, model, &mut lanes, &risks)?,
             Driver::ObeyRisk(_) => lanes
                 .iter()
-                .zip(&risks)
-                .map(|(l, r)| {
-                    if r[0] > 0.5 {
+                .zip(&c_t)
+                .map(|(l, c)| {
+                    if *c == Some(true) {
                         -1.0
                     } else {
-                        (0.15 + 0.45 * (OBEY_CRUISE_MPS - l.obs.ego.speed)).clamp(-0.5, 1.0)
+                        let limit = l.sim.info().layout.speed_limit_mps;
+                        (0.15 + 0.45 * (limit - l.obs.ego.speed)).clamp(-0.5, 1.0)
                     }
                 })
                 .collect(),
@@ -507,8 +473,7 @@ pub fn run_driver(
         // next episodes in order, or dropped once none are left.
         let mut done = Vec::new();
         for (i, lane) in lanes.iter_mut().enumerate() {
-            // c_t is the row's first float (risk::RiskState::row).
-            lane.keep(actions[i], risks[i].first().map(|&c| c > 0.5));
+            lane.keep(actions[i], c_t[i]);
             lane.obs = lane.sim.step(actions[i]);
             if let Some(outcome) = lane.obs.outcome {
                 match outcome {

@@ -736,11 +736,16 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
     };
     let run = |lanes| {
         let mut traces = Vec::new();
-        let cell =
-            eval::run_setting_in_lanes(&policy, &harl, setting, 9, 5_000_011, lanes, &mut |t| {
-                traces.push(t.clone())
-            })
-            .expect("collision test");
+        let cell = eval::run_driver(
+            eval::Driver::Policy(&policy),
+            &harl,
+            setting,
+            9,
+            5_000_011,
+            lanes,
+            &mut |t| traces.push(t.clone()),
+        )
+        .expect("collision test");
         traces.sort_by_key(|t| t.index);
         (cell, traces)
     };
