@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Why c_t flags frames that need no yielding, on a log of harl's simulator.
 
-    python3 tools/false_flags.py LABELLED.mcap [LABELLED.mcap ...]
+    python3 tools/false_flags.py [--min-pixels N] LABELLED.mcap [LABELLED.mcap ...]
 
 LABELLED.mcap: `harl label SIM.mcap -o LABELLED.mcap [--config ...]` of a log written by
 `harl simulate` (the labelled log keeps /sim/actors). A frame needs yielding as `harl
@@ -16,6 +16,9 @@ It also prints two bounds set by what the camera shows, not by harl's rules, for
 labeller that is right on every other frame: the precision it reaches when it flags
 every frame in which the waiting pedestrian is hidden, and the recall it keeps when it
 flags none (it then misses that pedestrian once it walks out onto the road unseen).
+With --min-pixels N a pedestrian showing fewer than N pixels of the semantic map counts
+as hidden (a labeller that finds pedestrians as blobs of at least N pixels cannot see
+it; 1, the default: any pixel in view).
 """
 
 import argparse
@@ -42,7 +45,7 @@ def read(path):
     return truths, labels
 
 
-def count(path):
+def count(path, min_pixels=1):
     truths, labels = read(path)
     script = {}
     c = collections.Counter()
@@ -68,21 +71,22 @@ def count(path):
             and not (scripted.on_road or scripted.on_crossing)
             and scripted.activity in (WAITING, WALKING)
         )
+        seen = scripted.visible_pixels >= min_pixels
         c["needing yield"] += need
         # Needing yield only because that script's pedestrian walked out unseen.
         others = any(
             (a.on_road or a.on_crossing) and not a.scripted for a in ahead
         )
-        if need and script[actors.episode] and not scripted.visible and not others:
+        if need and script[actors.episode] and not seen and not others:
             c["needing yield, its pedestrian on the road hidden"] += 1
         c["flagged, needing yield"] += label.unsafe and need
-        if not need and waiting and not scripted.visible:
+        if not need and waiting and not seen:
             c["no yield needed, waiting pedestrian hidden"] += 1
         if label.unsafe and not need:
             c["false flags"] += 1
             if waiting:
-                seen = "in view" if scripted.visible else "hidden"
-                c[f"  waiting pedestrian beside the occluder, {seen}"] += 1
+                where = "in view" if seen else "hidden"
+                c[f"  waiting pedestrian beside the occluder, {where}"] += 1
             elif any(0 < abs(a.position.y) - KERB_M <= 0.5 for a in ahead):
                 c["  a pedestrian within 0.5 m of the kerb"] += 1
             else:
@@ -92,9 +96,11 @@ def count(path):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--min-pixels", type=int, default=1)
     parser.add_argument("logs", nargs="+")
-    for path in parser.parse_args().logs:
-        c = count(path)
+    args = parser.parse_args()
+    for path in args.logs:
+        c = count(path, args.min_pixels)
         tp, fp = c["flagged, needing yield"], c["false flags"]
         print(f"{path}: precision {tp / max(1, tp + fp):.3f}")
         for key in sorted(c):

@@ -26,7 +26,7 @@ use crate::features::{Featurizer, Frame};
 use crate::fit::{POLICY_FORMAT, PolicyConfig};
 use crate::history::Memory;
 use crate::nets::{Actor, matrix, values};
-use crate::risk::{RiskFeatures, RiskState};
+use crate::risk::{RiskInputs, RiskState};
 
 /// Episodes run side by side.
 pub const LANES: usize = 8;
@@ -41,6 +41,11 @@ pub struct Policy {
 }
 
 impl Policy {
+    /// The tracker whose floats the policy reads, if any.
+    pub fn risk_inputs(&self) -> Option<&RiskInputs> {
+        self.featurizer.risk.as_ref()
+    }
+
     /// Loads DIR (`harl-train fit` output).
     pub fn load(dir: &Path, harl: Config) -> Result<Self, String> {
         let (cp, text) = crate::features::read_config(dir, "fit")?;
@@ -62,7 +67,7 @@ impl Policy {
         let config: PolicyConfig =
             toml::from_str(&text).map_err(|e| format!("{}: {}", cp.display(), e.message()))?;
         let featurizer = Featurizer::load(&dir.join("encoder"), config.attention, harl)?
-            .with_risk(config.risk_features);
+            .with_risk(config.risk_inputs());
         if featurizer.encoder_sha256 != config.encoder_sha256 {
             return Err(format!(
                 "{}: expected the encoder the policy trained with (sha256 {}), found {}",
@@ -347,7 +352,7 @@ pub enum Driver<'a> {
     /// No learning: full braking while the risk tracker of this method has c_t on, else
     /// towards the episode's speed limit. What a policy that learnt the labels' safety flag
     /// perfectly would do, so its rates are what the labels allow.
-    ObeyRisk(RiskFeatures),
+    ObeyRisk(&'a RiskInputs),
 }
 
 impl Driver<'_> {
@@ -361,7 +366,7 @@ impl Driver<'_> {
     fn risk_state(&self, harl: &Config) -> Option<RiskState> {
         match self {
             Self::Policy(p) => p.featurizer.risk_state(),
-            Self::ObeyRisk(kind) => Some(RiskState::new(*kind, harl)),
+            Self::ObeyRisk(inputs) => Some(RiskState::new(inputs, harl)),
         }
     }
 }
@@ -611,7 +616,7 @@ mod tests {
         };
         let mut traces = Vec::new();
         let cell = run_driver(
-            Driver::ObeyRisk(RiskFeatures::Motion),
+            Driver::ObeyRisk(&RiskInputs::Preset(crate::risk::RiskFeatures::Motion)),
             &harl,
             setting,
             3,

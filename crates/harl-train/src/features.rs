@@ -21,7 +21,7 @@ use crate::dataset::{DatasetError, DatasetOptions, DatasetReader, Observation, T
 use crate::encoder::{self, AutoEncoder, EncoderConfig};
 use crate::nets::values;
 use crate::onnx::{self, TractEncoder};
-use crate::risk::{self, RiskFeatures, RiskState};
+use crate::risk::{self, RiskInputs, RiskState};
 
 /// Frames encoded per forward pass.
 pub const BATCH: usize = 16;
@@ -62,7 +62,7 @@ pub struct Featurizer {
     /// Whether the cube is boosted by the class masks.
     pub attention: bool,
     /// The risk tracker's inputs after the speed, if any.
-    pub risk: Option<RiskFeatures>,
+    pub risk: Option<RiskInputs>,
     harl: Config,
     device: Device,
 }
@@ -97,14 +97,14 @@ impl Featurizer {
     }
 
     /// The same featurizer with the risk tracker's inputs after the speed.
-    pub fn with_risk(mut self, risk: Option<RiskFeatures>) -> Self {
+    pub fn with_risk(mut self, risk: Option<RiskInputs>) -> Self {
         self.risk = risk;
         self
     }
 
     /// A risk tracker for a new episode, when rows carry one's inputs.
     pub fn risk_state(&self) -> Option<RiskState> {
-        self.risk.map(|k| RiskState::new(k, &self.harl))
+        self.risk.as_ref().map(|k| RiskState::new(k, &self.harl))
     }
 
     /// The row's tail after the speed: the frame's risk floats, checked.
@@ -300,10 +300,10 @@ fn options_key(options: &DatasetOptions, featurizer: &Featurizer) -> String {
     let config = toml::to_string(&options.config).unwrap_or_default();
     let encoder = toml::to_string(&featurizer.config).unwrap_or_default();
     let key = format!("gap_s={} config={config} encoder={encoder}", options.gap_s);
-    match featurizer.risk {
+    match &featurizer.risk {
         // Entries without risk inputs keep the key they had before there were any.
         None => key,
-        Some(r) => format!("{key} risk={} risk_v={}", r.name(), risk::VERSION),
+        Some(r) => format!("{key} risk={} risk_v={}", r.cache_key(), risk::VERSION),
     }
 }
 

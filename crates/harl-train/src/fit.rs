@@ -178,9 +178,12 @@ pub struct PolicyConfig {
     /// Earlier frames stacked into each input (none for policies written before it).
     #[serde(default)]
     pub history: History,
-    /// The risk tracker's inputs in each row (`--risk-features`), if any.
+    /// The risk tracker's inputs in each row (`--risk-features paper|motion`), if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub risk_features: Option<crate::risk::RiskFeatures>,
+    /// The `[risk]` table the rows' tracker ran with instead (`--risk-features FILE`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub risk_config: Option<crate::risk::RiskFile>,
     /// Rewards are multiplied by this before training (IQL reference: 1000 over the
     /// spread of episode returns).
     pub reward_scale: f64,
@@ -191,6 +194,13 @@ pub struct PolicyConfig {
     pub sim_seeds: Vec<u64>,
     /// Feature normalisation.
     pub normalisation: Normalisation,
+}
+
+impl PolicyConfig {
+    /// The tracker whose floats the policy's rows carry, if any.
+    pub fn risk_inputs(&self) -> Option<crate::risk::RiskInputs> {
+        crate::risk::RiskInputs::from_saved(self.risk_features, self.risk_config.as_ref())
+    }
 }
 
 /// What a finished run reports (DIR/summary.json).
@@ -378,7 +388,7 @@ fn sim_judge(
     let featurizer =
         crate::features::Featurizer::load(&prepared.encoder_dir, prepared.attention, harl.clone())
             .map_err(FitError::Input)?
-            .with_risk(prepared.risk_features);
+            .with_risk(prepared.risk.clone());
     // The policy is built around the first candidate and drives with each next one.
     let mut parts = Some((config.clone(), featurizer));
     let mut policy: Option<crate::eval::Policy> = None;
@@ -527,7 +537,7 @@ pub struct Prepared {
     /// Whether attention was on.
     pub attention: bool,
     /// The risk tracker's inputs in the rows, if any.
-    pub risk_features: Option<crate::risk::RiskFeatures>,
+    pub risk: Option<crate::risk::RiskInputs>,
     /// The logs.
     pub data: Vec<String>,
     /// Their simulator seeds.
@@ -602,7 +612,8 @@ pub fn fit(
         encoder_sha256: prepared.encoder.1.clone(),
         feature_dim: dim,
         history,
-        risk_features: prepared.risk_features,
+        risk_features: prepared.risk.as_ref().and_then(|r| r.preset()),
+        risk_config: prepared.risk.as_ref().and_then(|r| r.file().cloned()),
         reward_scale,
         data: prepared.data.clone(),
         sim_seeds: prepared.sim_seeds.clone(),

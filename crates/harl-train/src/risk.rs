@@ -10,10 +10,16 @@
 //! none in view). The tracker is causal (it reads the frame and earlier ones), so the
 //! collision test runs the same tracker on the maps the policy sees, started afresh
 //! with each episode; training starts one afresh at each episode's first frame.
+//!
+//! The tracker runs with one of the labeller's methods ([`RiskFeatures`]) or with the
+//! `[risk]` table of a harl configuration file, so that the rows can carry exactly the
+//! c_t the logs were labelled with ([`RiskInputs`]).
 
 use harl::Config;
+use harl::config::Risk;
 use harl::map::ClassMap;
 use harl::risk::RiskTracker;
+use sha2::Digest;
 
 /// Floats the risk state adds to a row.
 pub const DIM: usize = 6;
@@ -26,9 +32,7 @@ pub const VERSION: u32 = 1;
 const NEAR_M: f64 = 10.0;
 
 /// Which of the labeller's risk methods gives the inputs.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RiskFeatures {
     /// The paper's factors (harl's default configuration).
@@ -46,15 +50,105 @@ impl RiskFeatures {
         }
     }
 
-    /// `harl` (classes, camera, distance) with this method's risk settings.
-    fn config(self, harl: &Config) -> Config {
-        let mut c = harl.clone();
-        let preset = harl::Config::preset(match self {
+    /// This method's risk settings.
+    fn settings(self) -> Risk {
+        harl::Config::preset(match self {
             Self::Paper => harl::config::Preset::Paper,
             Self::Motion => harl::config::Preset::Motion,
-        });
-        c.risk = preset.risk;
-        c
+        })
+        .risk
+    }
+}
+
+/// The `[risk]` table of a harl configuration file, as a policy keeps it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RiskFile {
+    /// The file's name, for messages.
+    pub name: String,
+    /// Its risk settings.
+    pub risk: Risk,
+}
+
+/// The settings of the tracker whose floats join the rows.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RiskInputs {
+    /// One of the labeller's methods.
+    Preset(RiskFeatures),
+    /// The `[risk]` table of a configuration file (`harl label --config FILE`).
+    File(Box<RiskFile>),
+}
+
+impl RiskInputs {
+    /// `paper`, `motion`, or the path of a harl configuration file whose `[risk]` table
+    /// the tracker runs with (the flag's value parser).
+    pub fn parse(value: &str) -> Result<Self, String> {
+        match value {
+            "paper" => return Ok(Self::Preset(RiskFeatures::Paper)),
+            "motion" => return Ok(Self::Preset(RiskFeatures::Motion)),
+            _ => {}
+        }
+        let path = std::path::Path::new(value);
+        if !path.is_file() {
+            return Err(format!(
+                "expected paper, motion or a harl configuration file, found {value:?} (no such file)"
+            ));
+        }
+        let config = Config::from_file(path).map_err(|e| e.to_string())?;
+        Ok(Self::File(Box::new(RiskFile {
+            name: path
+                .file_name()
+                .map_or_else(|| value.to_string(), |n| n.to_string_lossy().into_owned()),
+            risk: config.risk,
+        })))
+    }
+
+    /// A policy's inputs from its saved config fields.
+    pub fn from_saved(preset: Option<RiskFeatures>, file: Option<&RiskFile>) -> Option<Self> {
+        match file {
+            Some(f) => Some(Self::File(Box::new(f.clone()))),
+            None => preset.map(Self::Preset),
+        }
+    }
+
+    /// The method's name or the file's.
+    pub fn name(&self) -> &str {
+        match self {
+            Self::Preset(k) => k.name(),
+            Self::File(f) => &f.name,
+        }
+    }
+
+    /// The method, when the inputs are one (what a policy's `risk_features` holds).
+    pub fn preset(&self) -> Option<RiskFeatures> {
+        match self {
+            Self::Preset(k) => Some(*k),
+            Self::File(_) => None,
+        }
+    }
+
+    /// The file's table, when the inputs come from one (a policy's `risk_config`).
+    pub fn file(&self) -> Option<&RiskFile> {
+        match self {
+            Self::Preset(_) => None,
+            Self::File(f) => Some(f),
+        }
+    }
+
+    /// The tracker's settings.
+    pub fn settings(&self) -> Risk {
+        match self {
+            Self::Preset(k) => k.settings(),
+            Self::File(f) => f.risk.clone(),
+        }
+    }
+
+    /// What the feature cache's key holds of the inputs: a hash of the tracker's
+    /// settings, so that a file with a preset's table shares the preset's rows, and an
+    /// edited file, or a preset whose defaults changed, gets new ones.
+    pub fn cache_key(&self) -> String {
+        let text = toml::to_string(&self.settings()).unwrap_or_default();
+        let digest = sha2::Sha256::digest(text.as_bytes());
+        format!("sha256:{}", harl::config::hex(&digest))
     }
 }
 
@@ -67,9 +161,11 @@ pub struct RiskState {
 }
 
 impl RiskState {
-    /// A tracker for a new episode.
-    pub fn new(kind: RiskFeatures, harl: &Config) -> Self {
-        let config = kind.config(harl);
+    /// A tracker for a new episode: `harl` gives the classes, camera and distance,
+    /// `inputs` the risk settings.
+    pub fn new(inputs: &RiskInputs, harl: &Config) -> Self {
+        let mut config = harl.clone();
+        config.risk = inputs.settings();
         let size = config.classes.map_size as usize;
         let focal_px = harl::distance::focal_at_map(
             config.camera.focal_length_px,
@@ -123,7 +219,7 @@ mod tests {
     #[test]
     fn a_pedestrian_on_the_road_sets_c_t_and_its_nearness() {
         let harl = Config::default();
-        let mut s = RiskState::new(RiskFeatures::Paper, &harl);
+        let mut s = RiskState::new(&RiskInputs::Preset(RiskFeatures::Paper), &harl);
         let empty = vec![1u8; 224 * 224];
         let row = s.row(&empty, 0);
         assert_eq!(row[0], 0.0, "nobody in view: {row:?}");
@@ -131,11 +227,71 @@ mod tests {
         let near = s.row(&road_with_pedestrian(40), 100_000_000);
         assert_eq!(near[0], 1.0, "on the road: {near:?}");
         assert!(near[2] > 0.0, "F_p: {near:?}");
-        let mut t = RiskState::new(RiskFeatures::Paper, &harl);
+        let mut t = RiskState::new(&RiskInputs::Preset(RiskFeatures::Paper), &harl);
         let far = t.row(&road_with_pedestrian(8), 0);
         assert!(
             far[5] > 0.0 && far[5] < near[5],
             "a smaller blob is further: {far:?} against {near:?}"
         );
+    }
+
+    /// A harl configuration file in the system's temporary directory.
+    fn config_file(name: &str, text: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("harl-train-risk-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join(name);
+        std::fs::write(&path, text).expect("config written");
+        path
+    }
+
+    #[test]
+    fn a_configuration_files_risk_table_drives_the_tracker() {
+        let harl = Config::default();
+        let strict = config_file("strict.toml", "[risk]\nmin_blob_pixels = 1000\n");
+        let inputs = RiskInputs::parse(strict.to_str().expect("utf-8")).expect("parses");
+        assert_eq!(inputs.name(), "strict.toml");
+        assert_eq!(inputs.preset(), None);
+        assert_eq!(inputs.settings().min_blob_pixels, 1000);
+        // The 160-pixel pedestrian is one for the paper's method, not for the file's.
+        let map = road_with_pedestrian(40);
+        let paper = RiskState::new(&RiskInputs::Preset(RiskFeatures::Paper), &harl).row(&map, 0);
+        let file = RiskState::new(&inputs, &harl).row(&map, 0);
+        assert_eq!(
+            (paper[0], file[0]),
+            (1.0, 0.0),
+            "{paper:?} against {file:?}"
+        );
+
+        // The cache key follows the table, not the file's name.
+        let same = config_file("same.toml", "[risk]\nmin_blob_pixels = 1000\n");
+        let other = config_file("other.toml", "[risk]\nmin_blob_pixels = 999\n");
+        let key = |p: &std::path::Path| {
+            RiskInputs::parse(p.to_str().expect("utf-8"))
+                .expect("parses")
+                .cache_key()
+        };
+        assert_eq!(key(&strict), key(&same));
+        assert_ne!(key(&strict), key(&other));
+        let paper = RiskInputs::Preset(RiskFeatures::Paper).cache_key();
+        assert_ne!(key(&strict), paper);
+        // A file holding the paper's table is the paper's method.
+        assert_eq!(key(&config_file("paper.toml", "[risk]\n")), paper);
+        assert_ne!(RiskInputs::Preset(RiskFeatures::Motion).cache_key(), paper);
+    }
+
+    #[test]
+    fn a_value_that_is_neither_a_method_nor_a_configuration_is_refused() {
+        let missing = RiskInputs::parse("no-such-method").expect_err("refused");
+        assert!(
+            missing.contains("expected paper, motion or a harl configuration file"),
+            "{missing}"
+        );
+        let bad = config_file("bad.toml", "[risk]\nthreshold = \"high\"\n");
+        let err = RiskInputs::parse(bad.to_str().expect("utf-8")).expect_err("refused");
+        assert!(err.contains("bad.toml"), "{err}");
+        assert!(matches!(
+            RiskInputs::parse("motion"),
+            Ok(RiskInputs::Preset(RiskFeatures::Motion))
+        ));
     }
 }

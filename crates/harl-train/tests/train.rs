@@ -21,7 +21,7 @@ use harl_train::fit::{self, FitError, FitOptions, Prepared};
 use harl_train::history::{History, Memory};
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
-use harl_train::risk::RiskFeatures;
+use harl_train::risk::{RiskFeatures, RiskInputs};
 
 const SEED: u64 = 21;
 
@@ -118,7 +118,7 @@ fn prepared(f: &Fixture, attention: bool) -> Prepared {
         encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
         encoder_dir: f.encoder.clone(),
         attention,
-        risk_features: None,
+        risk: None,
         data: vec![f.log.display().to_string()],
         sim_seeds: vec![SEED],
     }
@@ -260,7 +260,7 @@ fn risk_inputs_in_the_cache_are_the_trackers_run_afresh_on_each_episode() {
     let dataset = DatasetOptions::default();
     let featurizer = Featurizer::load(&f.encoder, true, dataset.config.clone())
         .expect("encoder")
-        .with_risk(Some(RiskFeatures::Motion));
+        .with_risk(Some(RiskInputs::Preset(RiskFeatures::Motion)));
     let plain = Featurizer::load(&f.encoder, true, dataset.config.clone()).expect("encoder");
     assert_eq!(featurizer.dim(), plain.dim() + harl_train::risk::DIM);
     let set = feature_set(f, &featurizer, "cache-risk");
@@ -309,6 +309,60 @@ fn risk_inputs_in_the_cache_are_the_trackers_run_afresh_on_each_episode() {
         "c_t is on for {flagged} of {checked} frames"
     );
     assert!(set.episodes > 1, "episodes: {}", set.episodes);
+}
+
+#[test]
+fn a_policy_keeps_the_risk_table_of_the_configuration_it_was_trained_with() {
+    let _serial = serial();
+    // Rows from a configuration file's [risk] table (the motion preset looking 2 s
+    // ahead): the policy's config.toml keeps the table, and the policy loaded from it
+    // runs that tracker without the file.
+    let f = fixture();
+    let mut config = harl::Config::preset(harl::config::Preset::Motion);
+    config.risk.motion.horizon_s = 2.0;
+    let file = f.dir.join("ahead.toml");
+    std::fs::write(&file, config.to_toml()).expect("config written");
+    let inputs = RiskInputs::parse(&file.display().to_string()).expect("parses");
+    let dataset = DatasetOptions::default();
+    let featurizer = Featurizer::load(&f.encoder, true, dataset.config.clone())
+        .expect("encoder")
+        .with_risk(Some(inputs.clone()));
+    let prepared = Prepared {
+        set: feature_set(f, &featurizer, "cache-risk-file"),
+        encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
+        encoder_dir: f.encoder.clone(),
+        attention: true,
+        risk: Some(inputs.clone()),
+        data: vec![f.log.display().to_string()],
+        sim_seeds: vec![SEED],
+    };
+    assert_eq!(prepared.set.feature_dim, featurizer.dim());
+    let out = f.dir.join("policy-risk-file");
+    let _ = std::fs::remove_dir_all(&out);
+    fit::fit(
+        &options(AlgoKind::Bc, 2, out.clone()),
+        &prepared,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("fit");
+    std::fs::remove_file(&file).expect("file gone");
+    let policy = Policy::load(&out, harl::Config::default()).expect("policy");
+    assert_eq!(policy.config.risk_features, None);
+    let kept = policy
+        .config
+        .risk_config
+        .as_ref()
+        .expect("the table is kept");
+    assert_eq!(
+        (kept.name.as_str(), kept.risk.motion.horizon_s),
+        ("ahead.toml", 2.0)
+    );
+    assert_eq!(policy.risk_inputs(), Some(&inputs));
+    assert_ne!(
+        policy.risk_inputs().map(RiskInputs::cache_key),
+        Some(RiskInputs::Preset(RiskFeatures::Motion).cache_key()),
+        "rows of another table are cached apart"
+    );
 }
 
 #[test]
@@ -898,6 +952,15 @@ fn bad_input_gets_one_line_and_the_documented_status() {
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("--expectile") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written for a refused run");
+    // Risk inputs that are neither a method nor a configuration file: exit 2.
+    let (code, err) = iql_with("--risk-features", "no-such-config.toml");
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("--risk-features")
+            && err.contains("expected paper, motion or a harl configuration file"),
         "{err}"
     );
     assert!(!out.exists(), "nothing written for a refused run");

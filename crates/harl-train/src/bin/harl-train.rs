@@ -14,7 +14,7 @@ use harl_train::fit::{self, FitOptions, Prepared};
 use harl_train::history::History;
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
-use harl_train::risk::RiskFeatures;
+use harl_train::risk::RiskInputs;
 use harl_train::segment::augment::Augment;
 use harl_train::segment::train::{self as segment, Progress, SegmentOptions};
 
@@ -164,10 +164,11 @@ enum Command {
         no_attention: bool,
         /// Add harl's risk tracker to each row (c_t, P_t, F_p, F_c, F_h, the nearest
         /// pedestrian's nearness), run on the frames' maps by the paper's or the
-        /// motion-aware method; the collision test runs the same tracker. Beyond the
-        /// paper.
-        #[arg(long, value_enum)]
-        risk_features: Option<RiskFeatures>,
+        /// motion-aware method, or with the [risk] table of a harl configuration file
+        /// (the one the logs were labelled with); the collision test runs the same
+        /// tracker. Beyond the paper.
+        #[arg(long, value_name = "paper|motion|FILE", value_parser = RiskInputs::parse)]
+        risk_features: Option<RiskInputs>,
         /// Continue the run in --out from its last checkpoint.
         #[arg(long)]
         resume: bool,
@@ -222,10 +223,11 @@ enum Command {
             conflicts_with = "obey_risk"
         )]
         policy: Option<PathBuf>,
-        /// No policy: brake fully while this method's risk tracker has c_t on, else
-        /// drive at the speed limit (what the labels' safety flag alone allows).
-        #[arg(long, value_enum, value_name = "METHOD")]
-        obey_risk: Option<RiskFeatures>,
+        /// No policy: brake fully while this method's risk tracker (or one with a harl
+        /// configuration file's [risk] table) has c_t on, else drive at the speed
+        /// limit (what the labels' safety flag alone allows).
+        #[arg(long, value_name = "paper|motion|FILE", value_parser = RiskInputs::parse)]
+        obey_risk: Option<RiskInputs>,
         /// Episodes per setting.
         #[arg(long, default_value_t = 100)]
         episodes: u64,
@@ -302,8 +304,8 @@ enum Command {
         #[arg(long, default_value_t = eval::DEFAULT_SEED)]
         eval_seed: u64,
         /// Every run reads harl's risk tracker too (as for `fit`).
-        #[arg(long, value_enum)]
-        risk_features: Option<RiskFeatures>,
+        #[arg(long, value_name = "paper|motion|FILE", value_parser = RiskInputs::parse)]
+        risk_features: Option<RiskInputs>,
         /// The feature cache (as for `fit`).
         #[arg(long)]
         cache: Option<PathBuf>,
@@ -435,13 +437,13 @@ fn encoder_cmd(data: &[PathBuf], options: &PretrainOptions, gap_s: f64) -> Resul
 fn prepare(
     data: &[PathBuf],
     encoder: &Path,
-    (attention, risk_features): (bool, Option<RiskFeatures>),
+    (attention, risk): (bool, Option<RiskInputs>),
     cache: Option<PathBuf>,
     dataset: &DatasetOptions,
 ) -> Result<Prepared, Failure> {
     let featurizer = Featurizer::load(encoder, attention, dataset.config.clone())
         .map_err(|e| (e, 2))?
-        .with_risk(risk_features);
+        .with_risk(risk.clone());
     let dir = cache.unwrap_or_else(harl_train::cache::default_dir);
     let bar = bar(0, "frames");
     bar.set_message("features");
@@ -468,7 +470,7 @@ fn prepare(
         encoder: (featurizer.config.clone(), featurizer.encoder_sha256.clone()),
         encoder_dir: encoder.to_path_buf(),
         attention,
-        risk_features,
+        risk,
         data: data.iter().map(|p| p.display().to_string()).collect(),
         sim_seeds,
     })
@@ -478,7 +480,7 @@ fn fit_cmd(
     data: &[PathBuf],
     encoder: &Path,
     options: &FitOptions,
-    inputs: (bool, Option<RiskFeatures>),
+    inputs: (bool, Option<RiskInputs>),
     cache: Option<PathBuf>,
     gap_s: f64,
 ) -> Result<(), Failure> {
@@ -512,7 +514,7 @@ fn table_cmd(
     data: &[PathBuf],
     encoder: Option<PathBuf>,
     options: &harl_train::table::TableOptions,
-    risk_features: Option<RiskFeatures>,
+    risk_features: Option<RiskInputs>,
     cache: Option<PathBuf>,
     gap_s: f64,
 ) -> Result<(), Failure> {
@@ -583,7 +585,7 @@ fn ope_cmd(
     let prepared = prepare(
         data,
         &dir.join("encoder"),
-        (policy.config.attention, policy.config.risk_features),
+        (policy.config.attention, policy.config.risk_inputs()),
         cache,
         &dataset,
     )?;
@@ -611,7 +613,7 @@ fn ope_cmd(
 }
 
 fn eval_cmd(
-    driver: (Option<&Path>, Option<RiskFeatures>),
+    driver: (Option<&Path>, Option<RiskInputs>),
     episodes: u64,
     traffic: &[Traffic],
     occlusion: &[Occlusion],
@@ -632,11 +634,11 @@ fn eval_cmd(
         }
         None => None,
     };
-    let (driver, name) = match (&policy, dir, obey) {
+    let (driver, name) = match (&policy, dir, &obey) {
         (Some(p), Some(dir), _) => (eval::Driver::Policy(p), dir.display().to_string()),
-        (None, _, Some(kind)) => (
-            eval::Driver::ObeyRisk(kind),
-            format!("obey-risk {}", kind.name()),
+        (None, _, Some(inputs)) => (
+            eval::Driver::ObeyRisk(inputs),
+            format!("obey-risk {}", inputs.name()),
         ),
         _ => return Err(("expected --policy or --obey-risk".into(), 2)),
     };
