@@ -25,7 +25,7 @@ use harl::sim::{Occlusion, Outcome, ScenarioOptions, Sim, Traffic};
 use crate::features::{Featurizer, Frame};
 use crate::fit::{POLICY_FORMAT, PolicyConfig};
 use crate::history::Memory;
-use crate::nets::{Actor, matrix, values};
+use crate::nets::{Actor, Critic, matrix, values};
 use crate::risk::{RiskInputs, RiskState};
 
 /// Episodes run side by side.
@@ -38,6 +38,9 @@ pub struct Policy {
     actor: Actor,
     featurizer: Featurizer,
     device: Device,
+    /// The run's critic and the candidate actions it picks among, with
+    /// [`Policy::with_q_select`].
+    select: Option<(Critic, Vec<f32>)>,
 }
 
 impl Policy {
@@ -97,7 +100,34 @@ impl Policy {
             actor: actor.valid(),
             featurizer,
             device,
+            select: None,
         })
+    }
+
+    /// Drives with the action the run's final critic (DIR/checkpoint, min of the twin
+    /// Q) values most among the actor's own and `k` evenly spaced over [-1, 1], instead
+    /// of the actor's alone. Beyond IQL's reference, whose policy is its actor; IQL,
+    /// CQL and TD3+BC runs keep a critic, BC and BPPO runs none.
+    pub fn with_q_select(mut self, dir: &Path, k: usize) -> Result<Self, String> {
+        if k < 2 {
+            return Err(format!(
+                "--q-select: expected at least 2 actions, found {k}"
+            ));
+        }
+        let path = dir.join("checkpoint").join("critic.bpk");
+        if !path.is_file() {
+            return Err(format!(
+                "{}: expected the run's critic (IQL, CQL and TD3+BC runs keep one), found none",
+                path.display()
+            ));
+        }
+        let critic = Critic::new(self.config.feature_dim, &self.device);
+        let critic = crate::algo::load_module(critic, &path)?.valid();
+        let grid = (0..k)
+            .map(|i| -1.0 + 2.0 * i as f32 / (k - 1) as f32)
+            .collect();
+        self.select = Some((critic, grid));
+        Ok(self)
     }
 
     /// A policy of `config` driving with `actor`: a run's policy before it is written
@@ -108,6 +138,7 @@ impl Policy {
             actor,
             featurizer,
             device: Device::flex(),
+            select: None,
         }
     }
 
@@ -146,8 +177,29 @@ impl Policy {
             memory.input(row, &mut inputs);
             self.config.normalisation.apply(&mut inputs[at..]);
         }
-        let mean = self.actor.mean(matrix(inputs, d, &self.device));
-        Ok(values(mean).into_iter().map(f64::from).collect())
+        let b = frames.len();
+        let obs = matrix(inputs, d, &self.device);
+        let mean = values(self.actor.mean(obs.clone()));
+        let Some((critic, grid)) = &self.select else {
+            return Ok(mean.into_iter().map(f64::from).collect());
+        };
+        // Per frame: its actor's action first, then the grid.
+        let k = grid.len() + 1;
+        let mut candidates = Vec::with_capacity(b * k);
+        for &m in &mean {
+            candidates.push(m);
+            candidates.extend_from_slice(grid);
+        }
+        let (q1, q2) = critic.forward_actions(obs, matrix(candidates.clone(), k, &self.device));
+        let q = values(q1.min_pair(q2));
+        Ok(q.chunks_exact(k)
+            .zip(candidates.chunks_exact(k))
+            .map(|(q, a)| {
+                // The first best: the actor's own action on a tie.
+                let best = (1..k).fold(0, |best, i| if q[i] > q[best] { i } else { best });
+                f64::from(a[best])
+            })
+            .collect())
     }
 }
 
@@ -349,7 +401,7 @@ impl Lane {
 pub enum Driver<'a> {
     /// A trained policy.
     Policy(&'a Policy),
-    /// No learning: full braking while the risk tracker of this method has c_t on, else
+    /// No learning: full braking while a risk tracker with these settings has c_t on, else
     /// towards the episode's speed limit. What a policy that learnt the labels' safety flag
     /// perfectly would do, so its rates are what the labels allow.
     ObeyRisk(&'a RiskInputs),

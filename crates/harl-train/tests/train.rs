@@ -866,6 +866,45 @@ fn cql_td3bc_and_bppo_policies_brake_for_a_pedestrian_on_the_road() {
         }
     }
     assert!(failed.is_empty(), "{}", failed.join("\n"));
+    // Chosen by the CQL run's critic (--q-select 5), the actions are the candidates:
+    // the actor's own or one of -1, -0.5, 0, 0.5, 1.
+    let dir = f.dir.join("cql-trained");
+    let setting = Setting {
+        traffic: Traffic::Low,
+        occlusion: Occlusion::Partial,
+    };
+    let actions = |policy: &Policy| {
+        let mut traces = Vec::new();
+        eval::run_driver(
+            eval::Driver::Policy(policy),
+            &harl,
+            setting,
+            2,
+            5_000_011,
+            2,
+            &mut |t| traces.push(t.clone()),
+        )
+        .expect("collision test");
+        traces.sort_by_key(|t| t.index);
+        traces
+            .iter()
+            .flat_map(|t| t.last.iter().map(|s| s.action))
+            .collect::<Vec<f64>>()
+    };
+    let own = actions(&Policy::load(&dir, harl.clone()).expect("policy"));
+    let picked = Policy::load(&dir, harl.clone())
+        .and_then(|p| p.with_q_select(&dir, 5))
+        .expect("CQL keeps a critic");
+    let picked = actions(&picked);
+    let on_grid = picked
+        .iter()
+        .filter(|a| [-1.0, -0.5, 0.0, 0.5, 1.0].contains(*a))
+        .count();
+    assert!(
+        on_grid > 0,
+        "the critic picked the actor's action every time: {picked:?}"
+    );
+    assert_ne!(picked, own, "the critic changed no action");
 }
 
 fn harl_train(args: &[&str]) -> (i32, String) {
@@ -995,4 +1034,19 @@ fn bad_input_gets_one_line_and_the_documented_status() {
     ]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--seed"), "{err}");
+    // Choosing actions by the critic needs a run that keeps one (BC's does not): exit 2.
+    let (code, err) = harl_train(&[
+        "eval",
+        "--policy",
+        &s(&policy),
+        "--episodes",
+        "1",
+        "--q-select",
+        "11",
+    ]);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("critic.bpk") && err.trim().lines().count() == 1,
+        "{err}"
+    );
 }

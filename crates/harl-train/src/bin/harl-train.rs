@@ -247,6 +247,10 @@ enum Command {
         /// last 3 s (speed, action, c_t; for a collision, the pedestrian hit).
         #[arg(long, value_name = "FILE")]
         trace: Option<PathBuf>,
+        /// Drive with the action the run's critic values most among the actor's own
+        /// and K evenly spaced over [-1, 1] (IQL, CQL, TD3+BC; beyond the paper).
+        #[arg(long, value_name = "K", requires = "policy")]
+        q_select: Option<usize>,
     },
     /// Off-policy evaluation: fitted Q evaluation of a policy on labelled logs.
     Ope {
@@ -613,7 +617,7 @@ fn ope_cmd(
 }
 
 fn eval_cmd(
-    driver: (Option<&Path>, Option<RiskInputs>),
+    driver: (Option<&Path>, Option<RiskInputs>, Option<usize>),
     episodes: u64,
     traffic: &[Traffic],
     occlusion: &[Occlusion],
@@ -625,11 +629,14 @@ fn eval_cmd(
         return Err(("--episodes: expected at least 1".into(), 2));
     }
     let harl = harl::Config::default();
-    let (dir, obey) = driver;
+    let (dir, obey, q_select) = driver;
     let policy = match dir {
         Some(dir) => {
-            let policy = Policy::load(dir, harl.clone()).map_err(|e| (e, 2))?;
+            let mut policy = Policy::load(dir, harl.clone()).map_err(|e| (e, 2))?;
             eval::check_seed(&policy.config, seed, dir).map_err(|e| (e, 2))?;
+            if let Some(k) = q_select {
+                policy = policy.with_q_select(dir, k).map_err(|e| (e, 2))?;
+            }
             Some(policy)
         }
         None => None,
@@ -920,8 +927,9 @@ fn main() {
             seed,
             json,
             trace,
+            q_select,
         } => eval_cmd(
-            (policy.as_deref(), obey_risk),
+            (policy.as_deref(), obey_risk, q_select),
             episodes,
             &traffic,
             &occlusion,
