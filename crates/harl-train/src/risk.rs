@@ -82,10 +82,11 @@ impl RiskInputs {
     /// `paper`, `motion`, or the path of a harl configuration file whose `[risk]` table
     /// the tracker runs with (the flag's value parser).
     pub fn parse(value: &str) -> Result<Self, String> {
-        match value {
-            "paper" => return Ok(Self::Preset(RiskFeatures::Paper)),
-            "motion" => return Ok(Self::Preset(RiskFeatures::Motion)),
-            _ => {}
+        if let Some(k) = [RiskFeatures::Paper, RiskFeatures::Motion]
+            .into_iter()
+            .find(|k| k.name() == value)
+        {
+            return Ok(Self::Preset(k));
         }
         let path = std::path::Path::new(value);
         if !path.is_file() {

@@ -1021,29 +1021,25 @@ fn bad_input_gets_one_line_and_the_documented_status() {
     let (code, err) = harl_train(&["eval", "--policy", &s(&policy), "--episodes", "1"]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("format 1, found 99"), "{err}");
+    // The collision test of that policy, one episode, with one flag more.
+    let eval_with = |flag: &str, value: &str| {
+        harl_train(&[
+            "eval",
+            "--policy",
+            &s(&policy),
+            "--episodes",
+            "1",
+            flag,
+            value,
+        ])
+    };
     // The training logs' own seed is refused for evaluation.
     std::fs::write(&cp, text).expect("write");
-    let (code, err) = harl_train(&[
-        "eval",
-        "--policy",
-        &s(&policy),
-        "--episodes",
-        "1",
-        "--seed",
-        &SEED.to_string(),
-    ]);
+    let (code, err) = eval_with("--seed", &SEED.to_string());
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("--seed"), "{err}");
     // Choosing actions by the critic needs a run that keeps one (BC's does not): exit 2.
-    let (code, err) = harl_train(&[
-        "eval",
-        "--policy",
-        &s(&policy),
-        "--episodes",
-        "1",
-        "--q-select",
-        "11",
-    ]);
+    let (code, err) = eval_with("--q-select", "11");
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("critic.bpk") && err.trim().lines().count() == 1,
