@@ -69,6 +69,14 @@ impl Policy {
         }
         let config: PolicyConfig =
             toml::from_str(&text).map_err(|e| format!("{}: {}", cp.display(), e.message()))?;
+        if config.risk_inputs().is_some() && config.risk_version != crate::risk::VERSION {
+            return Err(format!(
+                "{}: expected risk inputs of layout {}, found {} (written by another version of harl-train: fit it again)",
+                cp.display(),
+                crate::risk::VERSION,
+                config.risk_version
+            ));
+        }
         let featurizer = Featurizer::load(&dir.join("encoder"), config.attention, harl)?
             .with_risk(config.risk_inputs());
         if featurizer.encoder_sha256 != config.encoder_sha256 {

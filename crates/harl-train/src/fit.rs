@@ -184,6 +184,10 @@ pub struct PolicyConfig {
     /// The `[risk]` table the rows' tracker ran with instead (`--risk-features FILE`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub risk_config: Option<crate::risk::RiskFile>,
+    /// The layout of those rows ([`crate::risk::VERSION`]; 1 for policies written
+    /// before the corridors joined them).
+    #[serde(default = "first_risk_version")]
+    pub risk_version: u32,
     /// Rewards are multiplied by this before training (IQL reference: 1000 over the
     /// spread of episode returns).
     pub reward_scale: f64,
@@ -194,6 +198,10 @@ pub struct PolicyConfig {
     pub sim_seeds: Vec<u64>,
     /// Feature normalisation.
     pub normalisation: Normalisation,
+}
+
+fn first_risk_version() -> u32 {
+    1
 }
 
 impl PolicyConfig {
@@ -614,6 +622,7 @@ pub fn fit(
         history,
         risk_features: prepared.risk.as_ref().and_then(|r| r.preset()),
         risk_config: prepared.risk.as_ref().and_then(|r| r.file().cloned()),
+        risk_version: crate::risk::VERSION,
         reward_scale,
         data: prepared.data.clone(),
         sim_seeds: prepared.sim_seeds.clone(),

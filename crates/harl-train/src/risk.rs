@@ -7,7 +7,13 @@
 //! runs on the frame's semantic map, the frames of an episode in order, exactly as the
 //! labeller runs it, and its assessment joins the row: c_t, P_t, F_p, F_c, F_h and the
 //! nearness `1 / (1 + d / 10 m)` of the closest pedestrian's pinhole distance (0 with
-//! none in view). The tracker is causal (it reads the frame and earlier ones), so the
+//! none in view). Then where the pedestrians are across the ego's path, which d_t does
+//! not say (in busy scenes someone is nearly always on the road, c_t nearly always on):
+//! the nearness of the closest pedestrian whose blob reaches into a corridor straight
+//! ahead, for corridors 1.5 m (the car and a margin), 3 m and 4.5 m either side of the
+//! camera's axis. A blob's lateral extent is its columns' offsets from the image centre
+//! times its pinhole depth over the focal length; this assumes square pixels in the map
+//! and a camera looking along the lane (both hold for harl's simulator). The tracker is causal (it reads the frame and earlier ones), so the
 //! collision test runs the same tracker on the maps the policy sees, started afresh
 //! with each episode; training starts one afresh at each episode's first frame.
 //!
@@ -22,11 +28,14 @@ use harl::risk::RiskTracker;
 use sha2::Digest;
 
 /// Floats the risk state adds to a row.
-pub const DIM: usize = 6;
+pub const DIM: usize = 6 + CORRIDORS_M.len();
 
-/// The rows' layout and meaning, part of the feature cache's key: bumped when either
-/// changes.
-pub const VERSION: u32 = 1;
+/// The rows' layout and meaning, part of the feature cache's key and of a policy's
+/// configuration: bumped when either changes.
+pub const VERSION: u32 = 2;
+
+/// Half-widths of the corridors ahead whose closest pedestrian's nearness joins the row, m.
+pub const CORRIDORS_M: [f64; 3] = [1.5, 3.0, 4.5];
 
 /// Distance at which the nearness is one half, m.
 const NEAR_M: f64 = 10.0;
@@ -188,17 +197,42 @@ impl RiskState {
         let n = self.size;
         let map = ClassMap::resized(n, n, n, map, n);
         let a = self.tracker.update_at(&map, t_ns as f64 * 1e-9);
-        let nearness = harl::distance::estimate(&a.blobs, self.height_m, self.focal_px)
-            .map_or(0.0, |d| 1.0 / (1.0 + d.max(0.0) / NEAR_M));
-        [
+        let nearness =
+            harl::distance::estimate(&a.blobs, self.height_m, self.focal_px).map_or(0.0, near);
+        let mut row = [0.0; DIM];
+        row[..6].copy_from_slice(&[
             f32::from(u8::from(a.unsafe_)),
             a.probability as f32,
             a.pedestrian as f32,
             a.crossing as f32,
             a.history as f32,
             nearness as f32,
-        ]
+        ]);
+        let centre = (n as f64 - 1.0) / 2.0;
+        for (slot, half) in row[6..].iter_mut().zip(CORRIDORS_M) {
+            *slot = a
+                .blobs
+                .iter()
+                .filter_map(|b| {
+                    let depth = harl::distance::pinhole(self.height_m, self.focal_px, b.height());
+                    let metres = |col: f64| (col - centre) * depth / self.focal_px;
+                    // The blob's columns span [left - 0.5, right + 0.5] around their centres.
+                    let (lo, hi) = (
+                        metres(f64::from(b.left) - 0.5),
+                        metres(f64::from(b.right) + 0.5),
+                    );
+                    (lo < half && hi > -half).then_some(depth)
+                })
+                .reduce(f64::min)
+                .map_or(0.0, near) as f32;
+        }
+        row
     }
+}
+
+/// `1 / (1 + d / NEAR_M)`: 1 at the camera, one half at [`NEAR_M`], towards 0 far off.
+fn near(d: f64) -> f64 {
+    1.0 / (1.0 + d.max(0.0) / NEAR_M)
 }
 
 #[cfg(test)]
@@ -207,14 +241,49 @@ mod tests {
 
     /// A map of road with a pedestrian standing on it, `h` rows tall, feet at row 180.
     fn road_with_pedestrian(h: usize) -> Vec<u8> {
+        road_with_pedestrian_at(h, 110)
+    }
+
+    /// The same, its four columns starting at `left`.
+    fn road_with_pedestrian_at(h: usize, left: usize) -> Vec<u8> {
         let size = 224;
         let mut m = vec![1u8; size * size];
         for y in 180 - h..180 {
-            for x in 110..114 {
+            for x in left..left + 4 {
                 m[y * size + x] = 12;
             }
         }
         m
+    }
+
+    #[test]
+    fn the_corridors_say_how_far_across_the_path_a_pedestrian_is() {
+        let harl = Config::default();
+        let row = |left| {
+            RiskState::new(&RiskInputs::Preset(RiskFeatures::Paper), &harl)
+                .row(&road_with_pedestrian_at(40, left), 0)
+        };
+        // 40 px tall at f = 112 px: 4.76 m deep, 4.25 cm a column.
+        let ahead = row(110);
+        let nearness = ahead[5];
+        assert!(nearness > 0.6, "{ahead:?}");
+        assert_eq!(
+            ahead[6..],
+            [nearness; 3],
+            "straight ahead: in every corridor"
+        );
+        // Columns 180-183: 2.89 to 3.06 m to the side.
+        let aside = row(180);
+        assert_eq!(aside[5], nearness, "as near as the one ahead");
+        assert_eq!(aside[6..], [0.0, nearness, nearness], "{aside:?}");
+        // Columns 200-203: 3.76 m and more.
+        assert_eq!(row(200)[6..], [0.0, 0.0, nearness]);
+        // On the left, mirrored: columns 40-43 end 2.89 m left of the axis.
+        assert_eq!(row(40)[6..], [0.0, nearness, nearness]);
+        // Nobody in view: no corridor holds anyone.
+        let empty = RiskState::new(&RiskInputs::Preset(RiskFeatures::Paper), &harl)
+            .row(&vec![1u8; 224 * 224], 0);
+        assert_eq!(empty[6..], [0.0; 3]);
     }
 
     #[test]

@@ -363,6 +363,21 @@ fn a_policy_keeps_the_risk_table_of_the_configuration_it_was_trained_with() {
         Some(RiskInputs::Preset(RiskFeatures::Motion).cache_key()),
         "rows of another table are cached apart"
     );
+    assert_eq!(policy.config.risk_version, harl_train::risk::VERSION);
+    // A policy whose rows have another layout (one written before the corridors joined
+    // them, say) is refused, not fed rows of the wrong meaning.
+    let path = out.join("config.toml");
+    let text = std::fs::read_to_string(&path).expect("config");
+    let old = text.replace(
+        &format!("risk_version = {}", harl_train::risk::VERSION),
+        "risk_version = 1",
+    );
+    assert_ne!(old, text);
+    std::fs::write(&path, old).expect("config rewritten");
+    let Err(err) = Policy::load(&out, harl::Config::default()) else {
+        panic!("a policy of the old layout loaded");
+    };
+    assert!(err.contains("expected risk inputs of layout"), "{err}");
 }
 
 #[test]
