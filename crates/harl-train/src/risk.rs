@@ -13,9 +13,11 @@
 //! ahead, for corridors 1.5 m (the car and a margin), 3 m and 4.5 m either side of the
 //! camera's axis. A blob's lateral extent is its columns' offsets from the image centre
 //! times its pinhole depth over the focal length; this assumes square pixels in the map
-//! and a camera looking along the lane (both hold for harl's simulator). The tracker is causal (it reads the frame and earlier ones), so the
-//! collision test runs the same tracker on the maps the policy sees, started afresh
-//! with each episode; training starts one afresh at each episode's first frame.
+//! and a camera looking along the lane (both hold for harl's simulator).
+//!
+//! The tracker is causal (it reads the frame and earlier ones), so the collision test
+//! runs the same tracker on the maps the policy sees, started afresh with each episode;
+//! training starts one afresh at each episode's first frame.
 //!
 //! The tracker runs with one of the labeller's methods ([`RiskFeatures`]) or with the
 //! `[risk]` table of a harl configuration file, so that the rows can carry exactly the
