@@ -13,7 +13,12 @@
 //! ahead, for corridors 1.5 m (the car and a margin), 3 m and 4.5 m either side of the
 //! camera's axis. A blob's lateral extent is its columns' offsets from the image centre
 //! times its pinhole depth over the focal length; this assumes square pixels in the map
-//! and a camera looking along the lane (both hold for harl's simulator).
+//! and a camera looking along the lane (both hold for harl's simulator). Last, where a
+//! pedestrian is going: the nearness of the closest one in the 1.5 m corridor or whose
+//! sideways motion brings it there within 2 s. Its sideways offset is compared with
+//! that of the pedestrian nearest to it in the frame at least 0.25 s earlier (within
+//! 1.5 m sideways and 4 m in depth); the offset does not change as the ego drives
+//! straight on, so what changes is the pedestrian's own motion.
 //!
 //! The tracker is causal (it reads the frame and earlier ones), so the collision test
 //! runs the same tracker on the maps the policy sees, started afresh with each episode;
@@ -30,14 +35,48 @@ use harl::risk::RiskTracker;
 use sha2::Digest;
 
 /// Floats the risk state adds to a row.
-pub const DIM: usize = 6 + CORRIDORS_M.len();
+pub const DIM: usize = 6 + CORRIDORS_M.len() + 1;
 
 /// The rows' layout and meaning, part of the feature cache's key and of a policy's
 /// configuration: bumped when either changes.
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
 
 /// Half-widths of the corridors ahead whose closest pedestrian's nearness joins the row, m.
 pub const CORRIDORS_M: [f64; 3] = [1.5, 3.0, 4.5];
+
+/// Sideways motion is measured over at least this long, s.
+const MOTION_BASE_S: f64 = 0.25;
+
+/// A pedestrian entering the path within this long counts as in it, s.
+const ENTERING_S: f64 = 2.0;
+
+/// Slower sideways motion than this is standing still, m/s.
+const STILL_MPS: f64 = 0.3;
+
+/// A pedestrian seen in a frame: pinhole depth and sideways extent, m.
+#[derive(Debug, Clone, Copy)]
+struct Seen {
+    depth: f64,
+    lo: f64,
+    hi: f64,
+}
+
+impl Seen {
+    fn centre(&self) -> f64 {
+        (self.lo + self.hi) / 2.0
+    }
+
+    /// Sideways gap to the corridor of half-width `half`, 0 inside it.
+    fn gap(&self, half: f64) -> f64 {
+        if self.lo >= half {
+            self.lo - half
+        } else if self.hi <= -half {
+            -half - self.hi
+        } else {
+            0.0
+        }
+    }
+}
 
 /// Distance at which the nearness is one half, m.
 const NEAR_M: f64 = 10.0;
@@ -170,6 +209,8 @@ pub struct RiskState {
     size: usize,
     focal_px: f64,
     height_m: f64,
+    /// Earlier frames' times and pedestrians, oldest first, the last second.
+    past: std::collections::VecDeque<(f64, Vec<Seen>)>,
 }
 
 impl RiskState {
@@ -191,6 +232,7 @@ impl RiskState {
             size,
             focal_px,
             height_m: config.distance.pedestrian_height_m,
+            past: std::collections::VecDeque::new(),
         }
     }
 
@@ -211,22 +253,57 @@ impl RiskState {
             nearness as f32,
         ]);
         let centre = (n as f64 - 1.0) / 2.0;
-        for (slot, half) in row[6..].iter_mut().zip(CORRIDORS_M) {
-            *slot = a
-                .blobs
-                .iter()
-                .filter_map(|b| {
-                    let depth = harl::distance::pinhole(self.height_m, self.focal_px, b.height());
-                    let metres = |col: f64| (col - centre) * depth / self.focal_px;
-                    // The blob's columns span [left - 0.5, right + 0.5] around their centres.
-                    let (lo, hi) = (
-                        metres(f64::from(b.left) - 0.5),
-                        metres(f64::from(b.right) + 0.5),
-                    );
-                    (lo < half && hi > -half).then_some(depth)
-                })
+        let seen: Vec<Seen> = a
+            .blobs
+            .iter()
+            .map(|b| {
+                let depth = harl::distance::pinhole(self.height_m, self.focal_px, b.height());
+                let metres = |col: f64| (col - centre) * depth / self.focal_px;
+                // The blob's columns span [left - 0.5, right + 0.5] around their centres.
+                Seen {
+                    depth,
+                    lo: metres(f64::from(b.left) - 0.5),
+                    hi: metres(f64::from(b.right) + 0.5),
+                }
+            })
+            .collect();
+        let closest = |keep: &dyn Fn(&Seen) -> bool| {
+            seen.iter()
+                .filter(|s| keep(s))
+                .map(|s| s.depth)
                 .reduce(f64::min)
-                .map_or(0.0, near) as f32;
+                .map_or(0.0, near) as f32
+        };
+        for (slot, half) in row[6..6 + CORRIDORS_M.len()].iter_mut().zip(CORRIDORS_M) {
+            *slot = closest(&|s| s.gap(half) == 0.0);
+        }
+        let t = t_ns as f64 * 1e-9;
+        let before = self
+            .past
+            .iter()
+            .rev()
+            .find(|(tp, _)| t - tp >= MOTION_BASE_S);
+        let path = CORRIDORS_M[0];
+        row[DIM - 1] = closest(&|s| {
+            if s.gap(path) == 0.0 {
+                return true;
+            }
+            let Some((tp, earlier)) = before else {
+                return false;
+            };
+            let x = s.centre();
+            earlier
+                .iter()
+                .filter(|e| (e.centre() - x).abs() < 1.5 && (e.depth - s.depth).abs() < 4.0)
+                .min_by(|a, b| (a.centre() - x).abs().total_cmp(&(b.centre() - x).abs()))
+                .is_some_and(|e| {
+                    let closing = (e.centre().abs() - x.abs()) / (t - tp);
+                    closing > STILL_MPS && s.gap(path) / closing < ENTERING_S
+                })
+        });
+        self.past.push_back((t, seen));
+        while self.past.front().is_some_and(|(tp, _)| t - tp > 1.0) {
+            self.past.pop_front();
         }
         row
     }
@@ -270,22 +347,51 @@ mod tests {
         let nearness = ahead[5];
         assert!(nearness > 0.6, "{ahead:?}");
         assert_eq!(
-            ahead[6..],
+            ahead[6..9],
             [nearness; 3],
             "straight ahead: in every corridor"
         );
         // Columns 180-183: 2.89 to 3.06 m to the side.
         let aside = row(180);
         assert_eq!(aside[5], nearness, "as near as the one ahead");
-        assert_eq!(aside[6..], [0.0, nearness, nearness], "{aside:?}");
+        assert_eq!(aside[6..9], [0.0, nearness, nearness], "{aside:?}");
         // Columns 200-203: 3.76 m and more.
-        assert_eq!(row(200)[6..], [0.0, 0.0, nearness]);
+        assert_eq!(row(200)[6..9], [0.0, 0.0, nearness]);
         // On the left, mirrored: columns 40-43 end 2.89 m left of the axis.
-        assert_eq!(row(40)[6..], [0.0, nearness, nearness]);
+        assert_eq!(row(40)[6..9], [0.0, nearness, nearness]);
         // Nobody in view: no corridor holds anyone.
         let empty = RiskState::new(&RiskInputs::Preset(RiskFeatures::Paper), &harl)
             .row(&vec![1u8; 224 * 224], 0);
-        assert_eq!(empty[6..], [0.0; 3]);
+        assert_eq!(empty[6..], [0.0; 4]);
+        // In the path: in it already.
+        assert_eq!(ahead[9], nearness);
+    }
+
+    #[test]
+    fn a_pedestrian_heading_for_the_path_counts_as_in_it_and_one_standing_still_does_not() {
+        let harl = Config::default();
+        // Two frames 0.3 s apart of a pedestrian 4.76 m deep, its columns at `from`,
+        // then at `to`: the second frame's last float.
+        let entering = |from, to, dt_ns: u64| {
+            let mut s = RiskState::new(&RiskInputs::Preset(RiskFeatures::Paper), &harl);
+            let first = s.row(&road_with_pedestrian_at(40, from), 1_000_000_000);
+            assert_eq!(first[9], 0.0, "nothing to compare the first frame with");
+            s.row(&road_with_pedestrian_at(40, to), 1_000_000_000 + dt_ns)
+        };
+        // From 2.98 m to 2.55 m off the axis in 0.3 s: 1.4 m/s, at the 1.5 m corridor in
+        // 0.7 s.
+        let walking_in = entering(180, 170, 300_000_000);
+        assert!(walking_in[9] > 0.6, "{walking_in:?}");
+        assert_eq!(walking_in[6], 0.0, "not in the path yet");
+        assert_eq!(walking_in[9], walking_in[5]);
+        // The same from the left.
+        assert_eq!(entering(40, 50, 300_000_000)[9], walking_in[9]);
+        // Standing, walking away, or measured over too short a time: not entering.
+        assert_eq!(entering(170, 170, 300_000_000)[9], 0.0);
+        assert_eq!(entering(170, 180, 300_000_000)[9], 0.0);
+        assert_eq!(entering(180, 170, 100_000_000)[9], 0.0);
+        // Too slow to reach the path within 2 s: 0.43 m/s with 1.9 m to go.
+        assert_eq!(entering(195, 192, 300_000_000)[9], 0.0);
     }
 
     #[test]
