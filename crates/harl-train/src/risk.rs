@@ -53,6 +53,14 @@ const ENTERING_S: f64 = 2.0;
 /// Slower sideways motion than this is standing still, m/s.
 const STILL_MPS: f64 = 0.3;
 
+/// An earlier pedestrian is the same one only within this far sideways, m, and in
+/// depth, m.
+const MATCH_SIDEWAYS_M: f64 = 1.5;
+const MATCH_DEPTH_M: f64 = 4.0;
+
+/// Earlier frames are kept this long, s.
+const PAST_S: f64 = 1.0;
+
 /// A pedestrian seen in a frame: pinhole depth and sideways extent, m.
 #[derive(Debug, Clone, Copy)]
 struct Seen {
@@ -209,7 +217,7 @@ pub struct RiskState {
     size: usize,
     focal_px: f64,
     height_m: f64,
-    /// Earlier frames' times and pedestrians, oldest first, the last second.
+    /// Earlier frames' times and pedestrians, oldest first, the last [`PAST_S`].
     past: std::collections::VecDeque<(f64, Vec<Seen>)>,
 }
 
@@ -240,7 +248,8 @@ impl RiskState {
     pub fn row(&mut self, map: &[u8], t_ns: u64) -> [f32; DIM] {
         let n = self.size;
         let map = ClassMap::resized(n, n, n, map, n);
-        let a = self.tracker.update_at(&map, t_ns as f64 * 1e-9);
+        let t = t_ns as f64 * 1e-9;
+        let a = self.tracker.update_at(&map, t);
         let nearness =
             harl::distance::estimate(&a.blobs, self.height_m, self.focal_px).map_or(0.0, near);
         let mut row = [0.0; DIM];
@@ -277,7 +286,6 @@ impl RiskState {
         for (slot, half) in row[6..6 + CORRIDORS_M.len()].iter_mut().zip(CORRIDORS_M) {
             *slot = closest(&|s| s.gap(half) == 0.0);
         }
-        let t = t_ns as f64 * 1e-9;
         let before = self
             .past
             .iter()
@@ -294,7 +302,10 @@ impl RiskState {
             let x = s.centre();
             earlier
                 .iter()
-                .filter(|e| (e.centre() - x).abs() < 1.5 && (e.depth - s.depth).abs() < 4.0)
+                .filter(|e| {
+                    (e.centre() - x).abs() < MATCH_SIDEWAYS_M
+                        && (e.depth - s.depth).abs() < MATCH_DEPTH_M
+                })
                 .min_by(|a, b| (a.centre() - x).abs().total_cmp(&(b.centre() - x).abs()))
                 .is_some_and(|e| {
                     let closing = (e.centre().abs() - x.abs()) / (t - tp);
@@ -302,7 +313,7 @@ impl RiskState {
                 })
         });
         self.past.push_back((t, seen));
-        while self.past.front().is_some_and(|(tp, _)| t - tp > 1.0) {
+        while self.past.front().is_some_and(|(tp, _)| t - tp > PAST_S) {
             self.past.pop_front();
         }
         row
