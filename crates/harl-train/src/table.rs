@@ -25,6 +25,16 @@ pub const ALGOS: [AlgoKind; 4] = [
     AlgoKind::Td3Bc,
 ];
 
+/// The order the cells run in: the cheapest fits first (TD3+BC and BPPO take minutes,
+/// IQL a quarter of an hour, CQL, which values 31 actions a state, over an hour on 2
+/// cores at 30,000 steps), so a table cut short holds as many cells as it can.
+const RUN_ORDER: [AlgoKind; 4] = [
+    AlgoKind::Td3Bc,
+    AlgoKind::Bppo,
+    AlgoKind::Iql,
+    AlgoKind::Cql,
+];
+
 /// Which reward labels a run trained on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Labels {
@@ -156,7 +166,7 @@ pub fn run(
 ) -> Result<Vec<Row>, FitError> {
     let harl = harl::Config::default();
     let mut rows: Vec<Row> = Vec::new();
-    for algo in ALGOS {
+    for algo in RUN_ORDER {
         for labels in [Labels::Gen, Labels::Uds] {
             let dir = run_dir(&options.out, algo, labels);
             let what = format!("{} ({})", algo.name(), labels.name());
@@ -214,6 +224,12 @@ pub fn run(
                 algo,
                 labels,
                 report: Some(report),
+            });
+            rows.sort_by_key(|r| {
+                (
+                    ALGOS.iter().position(|&a| a == r.algo),
+                    r.labels != Labels::Gen,
+                )
             });
             write_tables(&options.out, &rows)?;
         }

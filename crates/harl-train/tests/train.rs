@@ -572,6 +572,11 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
     let rows = table::run(&options, &p, &mut |s| stages.push(s.to_string())).expect("table");
     assert_eq!(rows.len(), 8, "four algorithms on Gen and UDS");
     assert_eq!(stages.len(), 16, "a fit and a test each: {stages:?}");
+    assert_eq!(stages[0], "fit td3bc (Gen)", "the cheapest fits run first");
+    assert_eq!(
+        stages[15], "collision test cql (UDS)",
+        "CQL, the dearest, last"
+    );
     for r in &rows {
         let report = r.report.as_ref().expect("tested");
         assert_eq!(report.cells.len(), 6);
@@ -590,6 +595,24 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
         "{md}"
     );
     assert!(md.contains("| paper IQL (Gen) | 100/0/0, 3.89 |"), "{md}");
+    let order: Vec<&str> = md
+        .lines()
+        .filter_map(|l| l.strip_prefix("| harl ")?.split(" |").next())
+        .collect();
+    assert_eq!(
+        order,
+        [
+            "IQL (Gen)",
+            "IQL (UDS)",
+            "CQL (Gen)",
+            "CQL (UDS)",
+            "BPPO (Gen)",
+            "BPPO (UDS)",
+            "TD3BC (Gen)",
+            "TD3BC (UDS)"
+        ],
+        "the table keeps the paper's order whatever order the cells ran in"
+    );
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).expect("json"))
             .expect("json");
@@ -605,11 +628,11 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
     assert_eq!(
         again,
         vec![
-            "collision test cql (UDS)",
             "fit td3bc (Gen)",
-            "collision test td3bc (Gen)"
+            "collision test td3bc (Gen)",
+            "collision test cql (UDS)"
         ],
-        "only what was missing is redone (a run trained anew is tested anew)"
+        "only what was missing is redone (a run trained anew is tested anew), cheapest first"
     );
     assert_eq!(
         std::fs::read_to_string(out.join("table.md")).expect("table.md"),
