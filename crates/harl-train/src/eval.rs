@@ -293,7 +293,7 @@ pub struct Hit {
 }
 
 /// One frame of an [`EpisodeTrace`].
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct TraceStep {
     /// s since the episode's start.
     pub t_s: f64,
@@ -312,6 +312,10 @@ pub struct TraceStep {
     pub hit_y_m: Option<f64>,
     /// See `hit_pixels`.
     pub hit_on_road: Option<bool>,
+    /// The risk row the policy read on this frame (`risk::RiskState::row`; empty, and
+    /// left out of the JSON, without risk inputs).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub risk: Vec<f32>,
 }
 
 /// A frame as the lane keeps it until the episode ends.
@@ -334,7 +338,7 @@ struct Lane {
 
 impl Lane {
     /// Remembers the frame the policy just acted on.
-    fn keep(&mut self, action: f64, c_t: Option<bool>) {
+    fn keep(&mut self, action: f64, c_t: Option<bool>, risk: &[f32]) {
         if self.kept.len() == TRACE_FRAMES {
             self.kept.pop_front();
         }
@@ -350,6 +354,7 @@ impl Lane {
                 hit_ahead_m: None,
                 hit_y_m: None,
                 hit_on_road: None,
+                risk: risk.to_vec(),
             },
             pedestrians: o
                 .actors
@@ -372,7 +377,7 @@ impl Lane {
             .kept
             .iter()
             .map(|k| {
-                let mut step = k.step;
+                let mut step = k.step.clone();
                 if let Some(h) = hit
                     && let Some(&(_, px, pos, road)) = k.pedestrians.iter().find(|p| p.0 == h.id)
                 {
@@ -538,7 +543,7 @@ pub fn run_driver(
         // next episodes in order, or dropped once none are left.
         let mut done = Vec::new();
         for (i, lane) in lanes.iter_mut().enumerate() {
-            lane.keep(actions[i], c_t[i]);
+            lane.keep(actions[i], c_t[i], &risks[i]);
             lane.obs = lane.sim.step(actions[i]);
             if let Some(outcome) = lane.obs.outcome {
                 match outcome {
@@ -692,6 +697,9 @@ mod tests {
             let share = t.unsafe_share.expect("the driver reads a tracker");
             assert!((0.0..=1.0).contains(&share), "{t:?}");
             for s in &t.last {
+                // The trace keeps the row the driver read; c_t is its first float.
+                assert_eq!(s.risk.len(), crate::risk::DIM, "{s:?}");
+                assert_eq!(s.c_t, Some(s.risk[0] > 0.5), "{s:?}");
                 match s.c_t {
                     Some(true) => {
                         on += 1;

@@ -148,6 +148,27 @@ pub struct Row {
     pub report: Option<Report>,
 }
 
+/// What [`run`] tells of its work.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Progress<'a> {
+    /// A stage begins: "fit ALGO (LABELS)" or "collision test ALGO (LABELS)".
+    Stage(&'a str),
+    /// A fit has taken `done` of its `total` steps.
+    Steps {
+        /// Steps done.
+        done: u64,
+        /// Steps in all.
+        total: u64,
+    },
+    /// A collision test has run `done` of its `total` episodes.
+    Episodes {
+        /// Episodes done.
+        done: u64,
+        /// Episodes in all (every setting's).
+        total: u64,
+    },
+}
+
 /// The cells' directory.
 pub fn run_dir(out: &Path, algo: AlgoKind, labels: Labels) -> PathBuf {
     out.join("runs")
@@ -158,11 +179,12 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> FitError + '_ {
     move |e| FitError::Io(format!("{}: {e}", path.display()))
 }
 
-/// Trains, tests and tabulates every cell not done yet; `progress` hears of each stage.
+/// Trains, tests and tabulates every cell not done yet; `progress` hears of each stage
+/// and of its steps or episodes as they finish.
 pub fn run(
     options: &TableOptions,
     prepared: &Prepared,
-    progress: &mut dyn FnMut(&str),
+    progress: &mut dyn FnMut(Progress<'_>),
 ) -> Result<Vec<Row>, FitError> {
     let harl = harl::Config::default();
     let mut rows: Vec<Row> = Vec::new();
@@ -176,7 +198,7 @@ pub fn run(
                     // Cut short before its first checkpoint: nothing to keep.
                     std::fs::remove_dir_all(&dir).map_err(io(&dir))?;
                 }
-                progress(&format!("fit {what}"));
+                progress(Progress::Stage(&format!("fit {what}")));
                 let o = FitOptions {
                     algo,
                     steps: options.steps,
@@ -189,7 +211,11 @@ pub fn run(
                     out: dir.clone(),
                     ..FitOptions::default()
                 };
-                fit::fit(&o, prepared, &mut |_| ControlFlow::Continue(()))?;
+                let total = options.steps;
+                fit::fit(&o, prepared, &mut |done| {
+                    progress(Progress::Steps { done, total });
+                    ControlFlow::Continue(())
+                })?;
             }
             let eval_path = dir.join("eval.json");
             let report = if eval_path.exists() {
@@ -197,17 +223,23 @@ pub fn run(
                 serde_json::from_slice(&text)
                     .map_err(|e| FitError::Io(format!("{}: {e}", eval_path.display())))?
             } else {
-                progress(&format!("collision test {what}"));
+                progress(Progress::Stage(&format!("collision test {what}")));
                 let policy = Policy::load(&dir, harl.clone()).map_err(FitError::Input)?;
                 eval::check_seed(&policy.config, options.eval_seed, &dir)
                     .map_err(FitError::Usage)?;
+                let settings = eval::all_settings();
+                let total = options.episodes * settings.len() as u64;
+                let mut done = 0;
                 let cells = eval::run_settings(
                     &policy,
                     &harl,
-                    &eval::all_settings(),
+                    &settings,
                     options.episodes,
                     options.eval_seed,
-                    &mut |_| (),
+                    &mut |_| {
+                        done += 1;
+                        progress(Progress::Episodes { done, total });
+                    },
                 )
                 .map_err(FitError::Io)?;
                 let report = Report {

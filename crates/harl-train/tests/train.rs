@@ -553,7 +553,7 @@ fn bppo_accepts_by_the_collision_test_when_asked() {
 
 #[test]
 fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
-    use harl_train::table::{self, Labels, TableOptions};
+    use harl_train::table::{self, Labels, Progress, TableOptions};
     let _serial = serial();
     let f = fixture();
     let p = prepared(f, true);
@@ -569,7 +569,17 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
         eval_seed: harl_train::eval::DEFAULT_SEED,
     };
     let mut stages = Vec::new();
-    let rows = table::run(&options, &p, &mut |s| stages.push(s.to_string())).expect("table");
+    let mut ticks = 0u64;
+    let rows = table::run(&options, &p, &mut |e| match e {
+        Progress::Stage(s) => stages.push(s.to_string()),
+        Progress::Steps { done, total } | Progress::Episodes { done, total } => {
+            assert!(done >= 1 && done <= total, "{done} of {total}");
+            ticks += 1;
+        }
+    })
+    .expect("table");
+    // Every run's 20 steps and every test's 6 episodes are told of as they finish.
+    assert_eq!(ticks, 8 * 20 + 8 * 6);
     assert_eq!(rows.len(), 8, "four algorithms on Gen and UDS");
     assert_eq!(stages.len(), 16, "a fit and a test each: {stages:?}");
     assert_eq!(stages[0], "fit td3bc (Gen)", "the cheapest fits run first");
@@ -624,7 +634,12 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
     std::fs::remove_file(cut.join("summary.json")).expect("remove");
     std::fs::remove_dir_all(cut.join("checkpoint")).expect("remove");
     let mut again = Vec::new();
-    table::run(&options, &p, &mut |s| again.push(s.to_string())).expect("table");
+    table::run(&options, &p, &mut |e| {
+        if let Progress::Stage(s) = e {
+            again.push(s.to_string());
+        }
+    })
+    .expect("table");
     assert_eq!(
         again,
         vec![

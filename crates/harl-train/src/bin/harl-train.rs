@@ -558,10 +558,31 @@ fn table_cmd(
     let dataset = dataset_options(gap_s)?;
     let prepared = prepare(data, &encoder, (true, risk_features), cache, &dataset)?;
     let started = std::time::Instant::now();
-    let rows = harl_train::table::run(options, &prepared, &mut |stage| {
-        eprintln!("harl-train: table: {stage}");
+    // One bar a stage: a fit's steps, then its test's episodes.
+    let mut current: Option<indicatif::ProgressBar> = None;
+    let rows = harl_train::table::run(options, &prepared, &mut |event| match event {
+        harl_train::table::Progress::Stage(stage) => {
+            if let Some(b) = current.take() {
+                b.finish_and_clear();
+            }
+            eprintln!("harl-train: table: {stage}");
+            current = None;
+        }
+        harl_train::table::Progress::Steps { done, total } => {
+            current
+                .get_or_insert_with(|| bar(total, "steps"))
+                .set_position(done);
+        }
+        harl_train::table::Progress::Episodes { done, total } => {
+            current
+                .get_or_insert_with(|| bar(total, "episodes"))
+                .set_position(done);
+        }
     })
     .map_err(|e| (e.to_string(), e.exit_code()))?;
+    if let Some(b) = current.take() {
+        b.finish_and_clear();
+    }
     print!("{}", harl_train::table::markdown(&rows));
     println!(
         "harl-train: table in {}: {} setups, {:.0} s this run",
