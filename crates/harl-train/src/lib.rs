@@ -16,6 +16,7 @@ pub mod dataset;
 pub mod encoder;
 pub mod eval;
 pub mod features;
+pub mod feed;
 pub mod fit;
 pub mod history;
 pub mod nets;

@@ -11,8 +11,6 @@
 use std::io::{BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -23,6 +21,7 @@ use harl::sim::rng::Rng;
 use crate::dataset::{DatasetOptions, DatasetReader};
 use crate::encoder::{self, AutoEncoder, EncoderConfig};
 use crate::features::{ENCODER_FORMAT, EncoderFile};
+use crate::feed::Shuffled;
 use crate::fit::{FitError, write_atomic};
 use crate::nets::scalar;
 
@@ -87,12 +86,6 @@ pub struct PretrainSummary {
     pub wall_s: f64,
 }
 
-enum Msg {
-    Frame(Sample),
-    PassEnd(u64),
-    Failed(FitError),
-}
-
 /// A frame and its map.
 type Sample = (Arc<[f32]>, Arc<[u8]>);
 
@@ -104,56 +97,31 @@ fn pixel_weights(map: &[u8], size: usize, side: usize, weight: &[f32; 256], out:
     }
 }
 
-/// Reads the logs again and again into `tx` until the receiver hangs up.
-fn reader(logs: Vec<PathBuf>, options: DatasetOptions) -> (Receiver<Msg>, Arc<AtomicBool>) {
-    let (tx, rx) = sync_channel::<Msg>(64);
-    let stop = Arc::new(AtomicBool::new(false));
-    let stopped = stop.clone();
-    let spawned = std::thread::Builder::new()
-        .name("frames".into())
-        .spawn(move || {
-            loop {
-                let mut reader = DatasetReader::new(&options);
-                let mut sent = 0u64;
-                for log in &logs {
-                    let name = log.display().to_string();
-                    let file = match std::fs::File::open(log) {
-                        Ok(f) => f,
-                        Err(e) => {
-                            let _ = tx.send(Msg::Failed(FitError::Input(format!(
-                                "{name}: cannot open: {e}"
-                            ))));
-                            return;
-                        }
-                    };
-                    let result = reader.read_log(BufReader::new(file), &name, &mut |t| {
-                        if !stopped.load(Ordering::Relaxed) {
-                            if tx
-                                .send(Msg::Frame((t.obs.image.clone(), t.obs.map.clone())))
-                                .is_err()
-                            {
-                                stopped.store(true, Ordering::Relaxed);
-                            }
-                            sent += 1;
-                        }
-                    });
-                    if let Err(e) = result {
-                        let _ = tx.send(Msg::Failed(FitError::Input(e.to_string())));
-                        return;
+/// One pass over the logs: each labelled frame and its map to `send`.
+fn pass(
+    logs: Vec<PathBuf>,
+    options: DatasetOptions,
+) -> impl FnMut(&mut dyn FnMut(Sample) -> bool) -> Result<(), FitError> + Send + 'static {
+    move |send| {
+        let mut reader = DatasetReader::new(&options);
+        for log in &logs {
+            let name = log.display().to_string();
+            let file = std::fs::File::open(log)
+                .map_err(|e| FitError::Input(format!("{name}: cannot open: {e}")))?;
+            let mut open = true;
+            reader
+                .read_log(BufReader::new(file), &name, &mut |t| {
+                    if open {
+                        open = send((t.obs.image.clone(), t.obs.map.clone()));
                     }
-                    if stopped.load(Ordering::Relaxed) {
-                        return;
-                    }
-                }
-                if tx.send(Msg::PassEnd(sent)).is_err() || sent == 0 {
-                    return;
-                }
+                })
+                .map_err(|e| FitError::Input(e.to_string()))?;
+            if !open {
+                break;
             }
-        });
-    if spawned.is_err() {
-        stop.store(true, Ordering::Relaxed);
+        }
+        Ok(())
     }
-    (rx, stop)
 }
 
 /// Trains the autoencoder on the logs' frames and writes ENC_DIR.
@@ -190,46 +158,22 @@ pub fn pretrain(
         )));
     }
     let started = Instant::now();
-    let (rx, stop) = reader(logs.to_vec(), dataset.clone());
-    let recv = |rx: &Receiver<Msg>| -> Result<Msg, FitError> {
-        match rx.recv() {
-            Ok(Msg::Failed(e)) => Err(e),
-            Ok(m) => Ok(m),
-            Err(_) => Err(FitError::Io("the frame reader stopped".into())),
-        }
-    };
-    let mut buffer: Vec<Sample> = Vec::with_capacity(options.buffer);
-    let mut frames_read = 0u64;
-    let mut whole = false;
-    while buffer.len() < options.buffer {
-        match recv(&rx)? {
-            Msg::Frame(f) => {
-                buffer.push(f);
-                frames_read += 1;
-            }
-            Msg::PassEnd(0) => {
-                return Err(FitError::Input(format!(
-                    "{}: expected labelled camera frames, found none",
-                    logs.iter()
-                        .map(|p| p.display().to_string())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )));
-            }
-            Msg::PassEnd(_) => {
-                whole = true;
-                break;
-            }
-            Msg::Failed(_) => unreachable!("recv maps failures to errors"),
-        }
-    }
-    let mut source = if whole {
-        stop.store(true, Ordering::Relaxed);
-        drop(rx);
-        None
-    } else {
-        Some(rx)
-    };
+    let mut feed = Shuffled::fill(
+        "frames",
+        64,
+        options.buffer,
+        pass(logs.to_vec(), dataset.clone()),
+        || {
+            FitError::Input(format!(
+                "{}: expected labelled camera frames, found none",
+                logs.iter()
+                    .map(|p| p.display().to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ))
+        },
+        &mut |_| (),
+    )?;
 
     let device = Device::flex();
     device.seed(options.seed);
@@ -257,21 +201,9 @@ pub fn pretrain(
         }
     }
     for step in 1..=options.steps {
-        if let Some(rx) = &source {
-            for _ in 0..fresh {
-                match recv(rx)? {
-                    Msg::Frame(f) => {
-                        let slot = rng.below(buffer.len());
-                        buffer[slot] = f;
-                        frames_read += 1;
-                    }
-                    Msg::PassEnd(_) => {}
-                    Msg::Failed(_) => unreachable!("recv maps failures to errors"),
-                }
-            }
-        }
+        feed.refresh(fresh, &mut rng)?;
         let picks: Vec<&Sample> = (0..options.batch_size)
-            .map(|_| &buffer[rng.below(buffer.len())])
+            .map(|_| feed.pick(&mut rng))
             .collect();
         let images: Vec<&[f32]> = picks.iter().map(|p| &p.0[..]).collect();
         let x = encoder::frames(&images, c.input, &ad);
@@ -296,7 +228,7 @@ pub fn pretrain(
             let line = serde_json::json!({
                 "step": step,
                 "reconstruction_loss": mean,
-                "frames_read": frames_read,
+                "frames_read": feed.read(),
                 "wall_s": started.elapsed().as_secs_f64(),
             });
             writeln!(metrics, "{line}")
@@ -304,8 +236,8 @@ pub fn pretrain(
             (sum, since) = (0.0, 0);
         }
     }
-    stop.store(true, Ordering::Relaxed);
-    source.take();
+    let frames_read = feed.read();
+    drop(feed);
     let summary = PretrainSummary {
         steps: options.steps,
         frames_read,

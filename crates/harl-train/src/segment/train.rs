@@ -18,9 +18,6 @@
 use std::io::{BufReader, Write};
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, sync_channel};
 use std::time::Instant;
 
 use burn::module::Module;
@@ -35,6 +32,7 @@ use super::loss::{Confusion, host_loss};
 use super::unet::{Unet, UnetConfig};
 use super::{CLASS_NAMES, export};
 use crate::algo::{load_module, load_optimizer, save_module, save_optimizer};
+use crate::feed::Shuffled;
 use crate::fit::{FitError, split, write_atomic};
 
 /// What `harl-train segment` was asked.
@@ -216,12 +214,6 @@ struct State {
     seed: u64,
 }
 
-enum Msg {
-    Frame(Sample),
-    PassEnd,
-    Failed(String),
-}
-
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> FitError + '_ {
     move |e| FitError::Io(format!("{}: {e}", path.display()))
 }
@@ -283,53 +275,32 @@ fn validation_set(
     Ok(out)
 }
 
-/// Reads the training episodes' frames again and again into the channel until the
-/// receiver hangs up.
-fn reader(
+/// One pass over the training episodes' frames: each to `send`.
+fn pass(
     logs: Vec<PathBuf>,
     config: Config,
     heldout: Vec<bool>,
-) -> (Receiver<Msg>, Arc<AtomicBool>) {
-    let (tx, rx) = sync_channel::<Msg>(32);
-    let stop = Arc::new(AtomicBool::new(false));
-    let stopped = stop.clone();
-    let spawned = std::thread::Builder::new()
-        .name("segment-frames".into())
-        .spawn(move || {
-            loop {
-                let mut reader = FrameReader::new(&config);
-                let mut sent = 0u64;
-                for log in &logs {
-                    let result = open(log).and_then(|source| {
-                        reader.read_log(source, &log.display().to_string(), &mut |pair| {
-                            if stopped.load(Ordering::Relaxed) {
-                                return Ok(false);
-                            }
-                            if heldout.get(pair.episode as usize).copied().unwrap_or(false) {
-                                return Ok(true);
-                            }
-                            let sample = pair.decode()?;
-                            sent += 1;
-                            Ok(tx.send(Msg::Frame(sample)).is_ok())
-                        })
-                    });
-                    if let Err(e) = result {
-                        let _ = tx.send(Msg::Failed(e));
-                        return;
+) -> impl FnMut(&mut dyn FnMut(Sample) -> bool) -> Result<(), FitError> + Send + 'static {
+    move |send| {
+        let mut reader = FrameReader::new(&config);
+        for log in &logs {
+            let mut listening = true;
+            let source = open(log).map_err(FitError::Input)?;
+            reader
+                .read_log(source, &log.display().to_string(), &mut |pair| {
+                    if heldout.get(pair.episode as usize).copied().unwrap_or(false) {
+                        return Ok(true);
                     }
-                    if stopped.load(Ordering::Relaxed) {
-                        return;
-                    }
-                }
-                if tx.send(Msg::PassEnd).is_err() || sent == 0 {
-                    return;
-                }
+                    listening = send(pair.decode()?);
+                    Ok(listening)
+                })
+                .map_err(FitError::Input)?;
+            if !listening {
+                break;
             }
-        });
-    if spawned.is_err() {
-        stop.store(true, Ordering::Relaxed);
+        }
+        Ok(())
     }
-    (rx, stop)
 }
 
 /// The learning rate at `step` (1-based) of `steps`: the paper's step schedule.
@@ -563,40 +534,18 @@ fn run(
         writeln!(metrics, "{v}").map_err(io_err(&metrics_path))
     };
 
-    let (rx, stop) = reader(logs.to_vec(), config.clone(), heldout.clone());
-    let recv = |rx: &Receiver<Msg>| -> Result<Msg, FitError> {
-        match rx.recv() {
-            Ok(Msg::Failed(e)) => Err(FitError::Input(e)),
-            Ok(m) => Ok(m),
-            Err(_) => Err(FitError::Io("the frame reader stopped".into())),
-        }
-    };
-    let mut buffer: Vec<Sample> = Vec::with_capacity(options.buffer);
-    let mut frames_read = 0u64;
-    let mut whole = false;
-    while buffer.len() < options.buffer {
-        match recv(&rx)? {
-            Msg::Frame(f) => {
-                buffer.push(f);
-                frames_read += 1;
-                if buffer.len().is_multiple_of(16) {
-                    progress(Progress::Filling(buffer.len())).is_continue();
-                }
+    let mut feed = Shuffled::fill(
+        "segment-frames",
+        32,
+        options.buffer,
+        pass(logs.to_vec(), config.clone(), heldout.clone()),
+        || FitError::Input("no training frames outside the held-out episodes".into()),
+        &mut |n| {
+            if n.is_multiple_of(16) {
+                progress(Progress::Filling(n)).is_continue();
             }
-            Msg::PassEnd => {
-                whole = true;
-                break;
-            }
-            Msg::Failed(_) => unreachable!("recv maps failures to errors"),
-        }
-    }
-    let source = if whole {
-        stop.store(true, Ordering::Relaxed);
-        drop(rx);
-        None
-    } else {
-        Some(rx)
-    };
+        },
+    )?;
 
     let (side, classes) = (unet.input, unet.classes);
     let crop = options.crop.unwrap_or(side);
@@ -625,25 +574,13 @@ fn run(
     while state.step < options.steps {
         state.step += 1;
         let step = state.step;
-        if let Some(rx) = &source {
-            for _ in 0..options.refresh {
-                match recv(rx)? {
-                    Msg::Frame(f) => {
-                        let slot = rng.below(buffer.len());
-                        buffer[slot] = f;
-                        frames_read += 1;
-                    }
-                    Msg::PassEnd => {}
-                    Msg::Failed(_) => unreachable!("recv maps failures to errors"),
-                }
-            }
-        }
+        feed.refresh(options.refresh, &mut rng)?;
         let (mut images, mut maps) = (
             Vec::with_capacity(options.batch_size * plane),
             Vec::with_capacity(options.batch_size * plane),
         );
         for _ in 0..options.batch_size {
-            let s = &buffer[rng.below(buffer.len())];
+            let s = feed.pick(&mut rng);
             let window = Window::draw(&mut rng, &s.map, side, crop, options.focus, focus_classes);
             options.augment.apply(
                 &mut rng,
@@ -696,7 +633,7 @@ fn run(
                 "cross_entropy": ce_sum / since as f64,
                 "dice": dice_sum / since as f64,
                 "learning_rate": lr,
-                "frames_read": frames_read,
+                "frames_read": feed.read(),
                 "wall_s": wall_before + run_started.elapsed().as_secs_f64(),
             });
             line(&mut metrics, &mut state, v)?;
@@ -719,8 +656,7 @@ fn run(
             break;
         }
     }
-    stop.store(true, Ordering::Relaxed);
-    drop(source);
+    drop(feed);
     if stopped {
         return Err(FitError::Interrupted(state.step));
     }
