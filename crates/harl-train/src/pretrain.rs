@@ -108,15 +108,15 @@ fn pass(
             let name = log.display().to_string();
             let file = std::fs::File::open(log)
                 .map_err(|e| FitError::Input(format!("{name}: cannot open: {e}")))?;
-            let mut open = true;
+            let mut listening = true;
             reader
                 .read_log(BufReader::new(file), &name, &mut |t| {
-                    if open {
-                        open = send((t.obs.image.clone(), t.obs.map.clone()));
+                    if listening {
+                        listening = send((t.obs.image.clone(), t.obs.map.clone()));
                     }
                 })
                 .map_err(|e| FitError::Input(e.to_string()))?;
-            if !open {
+            if !listening {
                 break;
             }
         }

@@ -566,7 +566,6 @@ fn table_cmd(
                 b.finish_and_clear();
             }
             eprintln!("harl-train: table: {stage}");
-            current = None;
         }
         harl_train::table::Progress::Steps { done, total } => {
             current
