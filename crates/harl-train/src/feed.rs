@@ -137,7 +137,9 @@ impl<T: Send + 'static> Shuffled<T> {
     pub fn read(&self) -> u64 {
         self.read
     }
+}
 
+impl<T> Shuffled<T> {
     /// Stops the thread and drops what waits in the channel.
     fn close(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
@@ -147,8 +149,7 @@ impl<T: Send + 'static> Shuffled<T> {
 
 impl<T> Drop for Shuffled<T> {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        self.source = None;
+        self.close();
     }
 }
 
