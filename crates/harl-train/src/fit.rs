@@ -58,6 +58,9 @@ pub struct FitOptions {
     pub accept_by_sim: u64,
     /// BPPO: improvement steps between two acceptance decisions.
     pub accept_every: u64,
+    /// BPPO: the trust region of the off-policy acceptance, in pi_b's standard
+    /// deviations (0: none).
+    pub trust: f64,
     /// IQL: the expectile of the value regression.
     pub expectile: f64,
     /// IQL: the inverse temperature of the advantage weights.
@@ -84,6 +87,7 @@ impl Default for FitOptions {
             cql_lagrange: false,
             accept_by_sim: 0,
             accept_every: 1,
+            trust: algo::BppoHyper::default().trust,
             expectile: Hyper::default().expectile,
             temperature: Hyper::default().temperature,
         }
@@ -123,6 +127,12 @@ impl FitOptions {
             return Err(format!(
                 "--temperature: expected a positive number, found {}",
                 self.temperature
+            ));
+        }
+        if !(self.trust >= 0.0 && self.trust.is_finite()) {
+            return Err(format!(
+                "--trust: expected a number at least 0, found {}",
+                self.trust
             ));
         }
         self.history.validate()
@@ -604,6 +614,7 @@ pub fn fit(
     hyper.cql.lagrange = options.cql_lagrange;
     hyper.bppo.accept_by_sim = options.accept_by_sim;
     hyper.bppo.accept_every = options.accept_every.max(1);
+    hyper.bppo.trust = options.trust;
     let history = options.history;
     let dim = history.dim(set.feature_dim);
     let norm = normalisation(set, history, &train)?;

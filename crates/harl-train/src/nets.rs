@@ -164,6 +164,11 @@ impl Actor {
         (self.mean(obs) + log_std.exp() * eps).clamp(-1.0, 1.0)
     }
 
+    /// The Gaussian's standard deviation (the same in every state).
+    pub fn std(&self) -> f64 {
+        scalar(self.log_std.val().clamp(LOG_STD.0, LOG_STD.1).exp().mean())
+    }
+
     /// log pi(action | obs), [B, 1].
     pub fn log_prob(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
         let mean = self.mean(obs);

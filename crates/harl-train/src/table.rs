@@ -135,6 +135,34 @@ pub struct TableOptions {
     pub episodes: u64,
     /// Seed of the collision test's episodes.
     pub eval_seed: u64,
+    /// BPPO cells: collision-test episodes a setting that decide each acceptance
+    /// (every 100 steps; 0: the off-policy estimate decides).
+    pub accept_by_sim: u64,
+    /// BPPO cells: the off-policy acceptance's trust region (`fit --trust`).
+    pub trust: f64,
+}
+
+impl TableOptions {
+    /// The fit options of one cell.
+    pub fn fit_options(&self, algo: AlgoKind, labels: Labels, resume: bool) -> FitOptions {
+        let bppo = algo == AlgoKind::Bppo;
+        let accept_by_sim = if bppo { self.accept_by_sim } else { 0 };
+        FitOptions {
+            algo,
+            steps: self.steps,
+            batch_size: self.batch_size,
+            seed: self.seed,
+            uds: (labels == Labels::Uds).then_some(self.uds),
+            log_every: 1000.min(self.steps.max(1)),
+            checkpoint_every: 1000,
+            resume,
+            out: run_dir(&self.out, algo, labels),
+            accept_by_sim,
+            accept_every: if accept_by_sim > 0 { 100 } else { 1 },
+            trust: self.trust,
+            ..FitOptions::default()
+        }
+    }
 }
 
 /// One cell of the table: a run and its test (None until it has run).
@@ -199,18 +227,7 @@ pub fn run(
                     std::fs::remove_dir_all(&dir).map_err(io(&dir))?;
                 }
                 progress(Progress::Stage(&format!("fit {what}")));
-                let o = FitOptions {
-                    algo,
-                    steps: options.steps,
-                    batch_size: options.batch_size,
-                    seed: options.seed,
-                    uds: (labels == Labels::Uds).then_some(options.uds),
-                    log_every: 1000.min(options.steps.max(1)),
-                    checkpoint_every: 1000,
-                    resume,
-                    out: dir.clone(),
-                    ..FitOptions::default()
-                };
+                let o = options.fit_options(algo, labels, resume);
                 let total = options.steps;
                 fit::fit(&o, prepared, &mut |done| {
                     progress(Progress::Steps { done, total });
@@ -356,4 +373,55 @@ pub fn json(rows: &[Row]) -> serde_json::Value {
         "rows": rows,
         "vlm": "not run: no vision-language model endpoint",
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn acceptance_flags_reach_the_bppo_cells_alone() {
+        let options = TableOptions {
+            out: PathBuf::from("t"),
+            steps: 30_000,
+            batch_size: 256,
+            seed: 1,
+            uds: 0.5,
+            episodes: 100,
+            eval_seed: 1,
+            accept_by_sim: 3,
+            trust: 0.5,
+        };
+        let bppo = options.fit_options(AlgoKind::Bppo, Labels::Uds, true);
+        assert_eq!((bppo.accept_by_sim, bppo.accept_every), (3, 100));
+        assert_eq!(bppo.trust, 0.5);
+        assert_eq!(bppo.uds, Some(0.5));
+        assert!(bppo.resume);
+        assert_eq!(bppo.out, PathBuf::from("t/runs/bppo-uds"));
+        let iql = options.fit_options(AlgoKind::Iql, Labels::Gen, false);
+        assert_eq!(
+            (iql.accept_by_sim, iql.uds),
+            (0, None),
+            "no simulator in IQL's fit"
+        );
+        let off = TableOptions {
+            accept_by_sim: 0,
+            ..options
+        };
+        let bppo = off.fit_options(AlgoKind::Bppo, Labels::Gen, false);
+        assert_eq!(
+            (bppo.accept_by_sim, bppo.accept_every),
+            (0, 1),
+            "fit's defaults"
+        );
+        assert_eq!(
+            FitOptions {
+                trust: -1.0,
+                ..bppo
+            }
+            .validate()
+            .unwrap_err(),
+            "--trust: expected a number at least 0, found -1"
+        );
+    }
 }

@@ -515,6 +515,9 @@ fn bppo_learns_its_value_q_and_behaviour_then_improves() {
     assert!((0.0..=1.0).contains(&accepted), "{accepted}");
     let clip = at(7, "clip").expect("clip");
     assert!(clip < 0.25 && clip > 0.25 * 0.96f64.powi(21), "{clip}");
+    assert!(at(6, "shift").is_none(), "no trust region before step 180");
+    let shift = at(7, "shift").expect("the policy's shift from the clone");
+    assert!(shift.is_finite() && shift >= 0.0, "{shift}");
     assert!(at(7, "td_error_heldout").is_some_and(f64::is_finite));
 }
 
@@ -567,6 +570,8 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
         uds: 0.5,
         episodes: 1,
         eval_seed: harl_train::eval::DEFAULT_SEED,
+        accept_by_sim: 0,
+        trust: 1.0,
     };
     let mut stages = Vec::new();
     let mut ticks = 0u64;

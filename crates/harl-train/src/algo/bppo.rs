@@ -13,10 +13,20 @@
 //!    ratio objective with a clip that decays for the first `decay_steps`. After each
 //!    `accept_every` steps (1) a decision: does the improved policy replace the old one?
 //!    By default an off-policy estimate decides, the mean of Q(s, pi(s)) over the batch's
-//!    states, new against old; with `--accept-by-sim N` the collision test does (mean
-//!    success over the six settings, N episodes each, every 100 steps by default). A
-//!    policy that is not better is rejected and pi goes back to the old one. The ratio
-//!    is taken against the old policy throughout.
+//!    states, new against old, and only inside a trust region around pi_b (below); with
+//!    `--accept-by-sim N` the collision test does (mean success over the six settings,
+//!    N episodes each, every 100 steps by default). A policy that is not better is
+//!    rejected and pi goes back to the old one. The ratio is taken against the old
+//!    policy throughout.
+//!
+//! The trust region (beyond the reference, whose acceptance runs the environment): the
+//! SARSA Q values the behaviour's actions, so its estimate of a policy means something
+//! only near pi_b. Each accepted step moves the old policy, and the clip bounds one step,
+//! not their sum: at full size (3,000 improvement steps) the policy walked off the data
+//! to braking everywhere, where Q extrapolated highest, and every step of the walk was
+//! accepted. So the estimate may only accept a candidate whose mean actions stay within
+//! `trust` of pi_b's standard deviation of it (root mean square over the batch's states
+//! of (mean - mean_b) / std_b); `trust = 0` lifts the limit.
 //!
 //! Defaults follow the authors' reference implementation (its Gym settings): learning
 //! rate 1e-4 everywhere, clip 0.25 decaying by 0.96 a step for the first 200 steps of
@@ -62,6 +72,10 @@ pub struct BppoHyper {
     /// Episodes a setting of the collision test that decides (0: the off-policy
     /// estimate decides).
     pub accept_by_sim: u64,
+    /// The off-policy estimate accepts only candidates whose mean actions stay within
+    /// this many of pi_b's standard deviations of pi_b's (root mean square over the
+    /// batch); 0: no limit.
+    pub trust: f64,
 }
 
 impl Default for BppoHyper {
@@ -76,6 +90,7 @@ impl Default for BppoHyper {
             target_every: 2,
             accept_every: 1,
             accept_by_sim: 0,
+            trust: 1.0,
         }
     }
 }
@@ -89,6 +104,8 @@ pub struct Bppo {
     actor: Actor,
     /// The last accepted policy.
     old: Actor,
+    /// pi_b as cloned (the improvement's start), the centre of the trust region.
+    clone: Actor,
     opt_value: ModuleOptimizer,
     opt_q: ModuleOptimizer,
     opt_bc: ModuleOptimizer,
@@ -112,6 +129,7 @@ impl Bppo {
             q_target: q.valid(),
             q,
             old: actor.clone(),
+            clone: actor.clone(),
             actor,
             opt_value: adam(),
             opt_q: adam(),
@@ -151,10 +169,23 @@ impl Bppo {
         scalar(self.q_of(obs, a).mean())
     }
 
-    /// Keeps `candidate` as the policy when its estimate on `obs` beats the old policy's,
-    /// else goes back to the old one; whether it was kept.
+    /// How far `actor`'s mean actions on `obs` are from pi_b's, in pi_b's standard
+    /// deviations (root mean square over the states).
+    pub fn shift(&self, actor: &Actor, obs: Tensor<2>) -> f64 {
+        let clone = self.clone.valid();
+        let std = clone.std();
+        let d = actor.valid().mean(obs.clone()) - clone.mean(obs);
+        (scalar(d.powi_scalar(2).mean()).sqrt()) / std
+    }
+
+    /// Keeps `candidate` as the policy when its estimate on `obs` beats the old policy's
+    /// and it stays within the trust region, else goes back to the old one; whether it
+    /// was kept.
     pub fn accept(&mut self, candidate: Actor, obs: Tensor<2>) -> bool {
-        let better = self.estimate(&candidate, obs.clone()) > self.estimate(&self.old, obs);
+        let trust = self.hyper.bppo.trust;
+        let inside = trust <= 0.0 || self.shift(&candidate, obs.clone()) <= trust;
+        let better =
+            inside && self.estimate(&candidate, obs.clone()) > self.estimate(&self.old, obs);
         if better {
             self.old = candidate.clone();
             self.actor = candidate;
@@ -223,10 +254,13 @@ impl Bppo {
         )
     }
 
-    fn improve(&mut self, b: &Batch, k: u64, last: bool) -> (f64, f64, f64) {
+    /// One improvement step: its loss, whether the decision (if one was taken) kept the
+    /// policy, the clip, and the policy's shift from pi_b after the step.
+    fn improve(&mut self, b: &Batch, k: u64, last: bool) -> (f64, f64, f64, f64) {
         let h = &self.hyper.bppo;
         if k == 0 {
             self.old = self.actor.clone();
+            self.clone = self.actor.clone();
             self.old_score = None;
         }
         let clip = h.clip * h.decay.powi(k.min(h.decay_steps) as i32);
@@ -267,6 +301,7 @@ impl Bppo {
             scalar(loss.detach().without_autodiff()),
             kept.map_or(f64::NAN, |k| if k { 1.0 } else { 0.0 }),
             clip,
+            self.shift(&self.actor, b.obs.clone()),
         )
     }
 }
@@ -275,12 +310,13 @@ impl Algorithm for Bppo {
     fn update(&mut self, b: &Batch, step: u64) -> Losses {
         let start = self.improve_from();
         let (mut value, mut q, mut bc) = (f64::NAN, f64::NAN, f64::NAN);
-        let (mut improve, mut accepted, mut clip) = (f64::NAN, f64::NAN, f64::NAN);
+        let (mut improve, mut accepted, mut clip, mut shift) =
+            (f64::NAN, f64::NAN, f64::NAN, f64::NAN);
         if step < start {
             (value, q, bc) = self.learn(b, step);
         } else {
             let last = step + 1 >= self.hyper.steps;
-            (improve, accepted, clip) = self.improve(b, step - start, last);
+            (improve, accepted, clip, shift) = self.improve(b, step - start, last);
         }
         // The same names every step (the run averages them over its log interval);
         // a phase's figures are NaN in the other (written as null).
@@ -291,6 +327,7 @@ impl Algorithm for Bppo {
             ("improve_loss", improve),
             ("accepted", accepted),
             ("clip", clip),
+            ("shift", shift),
         ]
     }
 
@@ -310,6 +347,7 @@ impl Algorithm for Bppo {
         save_module(&self.q_target, &dir.join("q_target.bpk"))?;
         save_module(&self.actor, &dir.join("actor.bpk"))?;
         save_module(&self.old, &dir.join("old_actor.bpk"))?;
+        save_module(&self.clone, &dir.join("clone_actor.bpk"))?;
         save_optimizer(&self.opt_value, &dir.join("value.adam.bpk"))?;
         save_optimizer(&self.opt_q, &dir.join("q.adam.bpk"))?;
         save_optimizer(&self.opt_bc, &dir.join("bc.adam.bpk"))?;
@@ -335,6 +373,7 @@ impl Algorithm for Bppo {
         self.q_target = load_module(self.q_target.clone(), &dir.join("q_target.bpk"))?;
         self.actor = load_module(self.actor.clone(), &dir.join("actor.bpk"))?;
         self.old = load_module(self.old.clone(), &dir.join("old_actor.bpk"))?;
+        self.clone = load_module(self.clone.clone(), &dir.join("clone_actor.bpk"))?;
         self.opt_value = load_optimizer(adam(), &dir.join("value.adam.bpk"))?;
         self.opt_q = load_optimizer(adam(), &dir.join("q.adam.bpk"))?;
         self.opt_bc = load_optimizer(adam(), &dir.join("bc.adam.bpk"))?;
@@ -425,9 +464,26 @@ mod tests {
             mean_action(algo.actor()).abs() < 0.1,
             "and the old one is back"
         );
-        algo.old = bad;
+        algo.old = bad.clone();
+        algo.clone = bad.clone();
+        assert!(
+            algo.shift(&good, b.obs.clone()) > 0.5,
+            "0.9 away from the clone's actions"
+        );
+        algo.hyper.bppo.trust = 0.5;
+        assert!(
+            !algo.accept(good.clone(), b.obs.clone()),
+            "a better one outside the trust region is rejected"
+        );
+        assert!(mean_action(algo.actor()) > 0.8, "and the old one is back");
+        assert_eq!(algo.accepted(), 0);
+        algo.hyper.bppo.trust = 0.0;
         assert!(algo.accept(good, b.obs.clone()), "a better one is kept");
         assert_eq!(algo.accepted(), 1);
         assert!(mean_action(&algo.old).abs() < 0.1);
+        assert!(
+            algo.shift(&bad, b.obs.clone()) < 1e-6,
+            "the clone is its own centre"
+        );
     }
 }

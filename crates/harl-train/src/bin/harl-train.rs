@@ -205,6 +205,11 @@ enum Command {
         /// with --accept-by-sim).
         #[arg(long, value_name = "K")]
         accept_every: Option<u64>,
+        /// BPPO: the off-policy estimate accepts an improved policy only while its mean
+        /// actions stay within this many of the cloned behaviour's standard deviations
+        /// of the clone's (root mean square over the batch); 0: no limit.
+        #[arg(long, value_name = "S", default_value_t = FitOptions::default().trust)]
+        trust: f64,
         /// IQL: the expectile of the value regression (the reference's 0.7; higher
         /// values the data's better actions more).
         #[arg(long, default_value_t = FitOptions::default().expectile)]
@@ -307,6 +312,13 @@ enum Command {
         /// Seed of the collision test's episodes.
         #[arg(long, default_value_t = eval::DEFAULT_SEED)]
         eval_seed: u64,
+        /// BPPO cells: the collision test (N episodes a setting, every 100 steps)
+        /// decides whether an improved policy is kept, as for `fit`.
+        #[arg(long, value_name = "N")]
+        accept_by_sim: Option<u64>,
+        /// BPPO cells: the off-policy acceptance's trust region, as for `fit`.
+        #[arg(long, value_name = "S", default_value_t = FitOptions::default().trust)]
+        trust: f64,
         /// Every run reads harl's risk tracker too (as for `fit`).
         #[arg(long, value_name = "paper|motion|FILE", value_parser = RiskInputs::parse)]
         risk_features: Option<RiskInputs>,
@@ -537,6 +549,11 @@ fn table_cmd(
             2,
         ));
     }
+    // The cells' own flags are checked before the encoder trains, not at the first cell.
+    options
+        .fit_options(AlgoKind::Bppo, harl_train::table::Labels::Gen, false)
+        .validate()
+        .map_err(|e| (e, 2))?;
     std::fs::create_dir_all(&options.out)
         .map_err(|e| (format!("{}: {e}", options.out.display()), 1))?;
     let encoder = match encoder {
@@ -858,6 +875,7 @@ fn main() {
             cql_lagrange,
             accept_by_sim,
             accept_every,
+            trust,
             expectile,
             temperature,
         } => {
@@ -885,6 +903,7 @@ fn main() {
                 cql_lagrange,
                 accept_by_sim: accept_by_sim.unwrap_or(0),
                 accept_every: accept_every.unwrap_or(if accept_by_sim.is_some() { 100 } else { 1 }),
+                trust,
                 expectile,
                 temperature,
             };
@@ -907,6 +926,8 @@ fn main() {
             uds,
             episodes,
             eval_seed,
+            accept_by_sim,
+            trust,
             risk_features,
             cache,
             gap_s,
@@ -919,6 +940,8 @@ fn main() {
                 uds,
                 episodes,
                 eval_seed,
+                accept_by_sim: accept_by_sim.unwrap_or(0),
+                trust,
             };
             table_cmd(&data, encoder, &options, risk_features, cache, gap_s)
         }
