@@ -20,26 +20,10 @@ train=${HARL_TRAIN:-target/release/harl-train}
 mkdir -p "$out/logs"
 export HARL_CACHE_DIR=${HARL_CACHE_DIR:-$out/cache}
 
-timed() { # NAME CMD...: runs CMD, appends NAME and its wall seconds to times.tsv
-  local name=$1 t0 t1
-  shift
-  t0=$(date +%s.%N)
-  "$@"
-  t1=$(date +%s.%N)
-  awk -v n="$name" -v a="$t0" -v b="$t1" 'BEGIN { printf "%s\t%.1f\n", n, b - a }' >> "$out/times.tsv"
-}
+# shellcheck source=tools/experiment_lib.sh
+. tools/experiment_lib.sh
 
-seed=1
-for traffic in low medium high; do
-  for occlusion in partial full; do
-    sim="$out/logs/sim-$traffic-$occlusion.mcap"
-    lab="$out/logs/lab-$traffic-$occlusion.mcap"
-    [ -e "$sim" ] || timed "simulate $traffic $occlusion" "$harl" simulate -o "$sim" \
-      --episodes "$per" --seed "$seed" --traffic "$traffic" --occlusion "$occlusion" --policy mixed
-    [ -e "$lab" ] || timed "label $traffic $occlusion" "$harl" label "$sim" -o "$lab" --quiet
-    seed=$((seed + 1))
-  done
-done
+simulate_and_label "$out/logs" lab "$per" 1
 logs=("$out"/logs/lab-*.mcap)
 "$train" dataset --data "${logs[@]}"
 

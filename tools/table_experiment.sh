@@ -22,14 +22,8 @@ train=${HARL_TRAIN:-target/release/harl-train}
 mkdir -p "$out/logs"
 export HARL_CACHE_DIR=${HARL_CACHE_DIR:-$out/cache}
 
-timed() { # NAME CMD...: runs CMD, appends NAME and its wall seconds to times.tsv
-  local name=$1 t0 t1
-  shift
-  t0=$(date +%s.%N)
-  "$@"
-  t1=$(date +%s.%N)
-  awk -v n="$name" -v a="$t0" -v b="$t1" 'BEGIN { printf "%s\t%.1f\n", n, b - a }' >> "$out/times.tsv"
-}
+# shellcheck source=tools/experiment_lib.sh
+. tools/experiment_lib.sh
 
 if [ ! -e "$out/h2.toml" ]; then
   "$harl" config --preset motion | awk '
@@ -40,18 +34,7 @@ if [ ! -e "$out/h2.toml" ]; then
   mv "$out/h2.toml.part" "$out/h2.toml"
 fi
 
-seed=1
-for traffic in low medium high; do
-  for occlusion in partial full; do
-    sim="$out/logs/sim-$traffic-$occlusion.mcap"
-    lab="$out/logs/h2-$traffic-$occlusion.mcap"
-    [ -e "$sim" ] || timed "simulate $traffic $occlusion" "$harl" simulate -o "$sim" \
-      --episodes "$per" --seed "$seed" --traffic "$traffic" --occlusion "$occlusion" --policy mixed
-    [ -e "$lab" ] || timed "label $traffic $occlusion" "$harl" label "$sim" -o "$lab" \
-      --config "$out/h2.toml" --quiet
-    seed=$((seed + 1))
-  done
-done
+simulate_and_label "$out/logs" h2 "$per" 1 --config "$out/h2.toml"
 logs=("$out"/logs/h2-*.mcap)
 
 [ -e "$out/enc/config.toml" ] || timed encoder "$train" encoder --data "${logs[@]}" --out "$out/enc"
@@ -60,18 +43,7 @@ timed table "$train" table --data "${logs[@]}" --encoder "$out/enc" --out "$out/
 
 # FQE against the collision test: every finished cell judged on held-out episodes
 # (seeds 701..706, 5 a setting, labelled the same way), ranked against its success.
-seed=701
-for traffic in low medium high; do
-  for occlusion in partial full; do
-    sim="$out/heldout/sim-$traffic-$occlusion.mcap"
-    lab="$out/heldout/h2-$traffic-$occlusion.mcap"
-    mkdir -p "$out/heldout"
-    [ -e "$sim" ] || "$harl" simulate -o "$sim" --episodes 5 --seed "$seed" \
-      --traffic "$traffic" --occlusion "$occlusion" --policy mixed
-    [ -e "$lab" ] || "$harl" label "$sim" -o "$lab" --config "$out/h2.toml" --quiet
-    seed=$((seed + 1))
-  done
-done
+simulate_and_label "$out/heldout" h2 5 701 --config "$out/h2.toml"
 pairs=()
 for run in "$out"/table/runs/*/; do
   run=${run%/}
