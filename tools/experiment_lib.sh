@@ -1,5 +1,10 @@
-# Shared by tools/paper_experiment.sh and tools/table_experiment.sh (sourced; needs
-# $out, $harl).
+# Shared by tools/paper_experiment.sh and tools/table_experiment.sh (sourced once $out
+# is set): the binaries ($HARL and $HARL_TRAIN, else target/release/{harl,harl-train}),
+# OUT itself and the feature cache under it ($HARL_CACHE_DIR, else OUT/cache).
+harl=${HARL:-target/release/harl}
+train=${HARL_TRAIN:-target/release/harl-train}
+mkdir -p "$out"
+export HARL_CACHE_DIR=${HARL_CACHE_DIR:-$out/cache}
 
 timed() { # NAME CMD...: runs CMD, appends NAME and its wall seconds to $out/times.tsv
   local name=$1 t0 t1

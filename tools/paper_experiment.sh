@@ -15,11 +15,6 @@ out=${1:?usage: tools/paper_experiment.sh OUT [EPISODES_PER_SETTING] [STEPS] [EV
 per=${2:-17}
 steps=${3:-100000}
 eval_n=${4:-100}
-harl=${HARL:-target/release/harl}
-train=${HARL_TRAIN:-target/release/harl-train}
-mkdir -p "$out/logs"
-export HARL_CACHE_DIR=${HARL_CACHE_DIR:-$out/cache}
-
 # shellcheck source=tools/experiment_lib.sh
 . tools/experiment_lib.sh
 

@@ -17,11 +17,6 @@ out=${1:?usage: tools/table_experiment.sh OUT [EPISODES_PER_SETTING] [STEPS] [EV
 per=${2:-67}
 steps=${3:-30000}
 eval_n=${4:-100}
-harl=${HARL:-target/release/harl}
-train=${HARL_TRAIN:-target/release/harl-train}
-mkdir -p "$out/logs"
-export HARL_CACHE_DIR=${HARL_CACHE_DIR:-$out/cache}
-
 # shellcheck source=tools/experiment_lib.sh
 . tools/experiment_lib.sh
 

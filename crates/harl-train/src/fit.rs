@@ -95,6 +95,12 @@ impl Default for FitOptions {
 }
 
 impl FitOptions {
+    /// BPPO's improvement steps between two decisions unless told: 100 when the
+    /// collision test decides (each decision runs episodes), else every step.
+    pub fn default_accept_every(by_sim: bool) -> u64 {
+        if by_sim { 100 } else { 1 }
+    }
+
     /// Checks the options before any work (exit 2).
     pub fn validate(&self) -> Result<(), String> {
         if self.steps == 0 {

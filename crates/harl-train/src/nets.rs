@@ -135,11 +135,7 @@ impl Actor {
     /// action the policy takes.
     pub fn sample(&self, obs: Tensor<2>, eps: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         let pre = self.net.forward(obs);
-        let log_std = self
-            .log_std
-            .val()
-            .clamp(LOG_STD.0, LOG_STD.1)
-            .unsqueeze::<2>();
+        let log_std = self.bounded_log_std().unsqueeze::<2>();
         let u = pre + log_std.clone().exp() * eps.clone();
         // log(1 - tanh(u)^2) = 2 (ln 2 - u - softplus(-2u)), softplus(x) written as
         // max(x, 0) + ln(1 + e^-|x|) so that it never overflows.
@@ -156,27 +152,24 @@ impl Actor {
     /// Draws of the Gaussian [`Actor::log_prob`] scores (around the mean action, with
     /// the spread) for standard normal noise `eps`, [B, 1], clamped to [-1, 1].
     pub fn sample_gaussian(&self, obs: Tensor<2>, eps: Tensor<2>) -> Tensor<2> {
-        let log_std = self
-            .log_std
-            .val()
-            .clamp(LOG_STD.0, LOG_STD.1)
-            .unsqueeze::<2>();
+        let log_std = self.bounded_log_std().unsqueeze::<2>();
         (self.mean(obs) + log_std.exp() * eps).clamp(-1.0, 1.0)
     }
 
     /// The Gaussian's standard deviation (the same in every state).
     pub fn std(&self) -> f64 {
-        scalar(self.log_std.val().clamp(LOG_STD.0, LOG_STD.1).exp().mean())
+        scalar(self.bounded_log_std().exp().mean())
+    }
+
+    /// The log standard deviation within its bounds, [1].
+    fn bounded_log_std(&self) -> Tensor<1> {
+        self.log_std.val().clamp(LOG_STD.0, LOG_STD.1)
     }
 
     /// log pi(action | obs), [B, 1].
     pub fn log_prob(&self, obs: Tensor<2>, action: Tensor<2>) -> Tensor<2> {
         let mean = self.mean(obs);
-        let log_std = self
-            .log_std
-            .val()
-            .clamp(LOG_STD.0, LOG_STD.1)
-            .unsqueeze::<2>();
+        let log_std = self.bounded_log_std().unsqueeze::<2>();
         let z = (action - mean) / log_std.clone().exp();
         z.powi_scalar(2).mul_scalar(-0.5) - log_std - 0.5 * (2.0 * std::f64::consts::PI).ln()
     }

@@ -158,7 +158,7 @@ impl TableOptions {
             resume,
             out: run_dir(&self.out, algo, labels),
             accept_by_sim,
-            accept_every: if accept_by_sim > 0 { 100 } else { 1 },
+            accept_every: FitOptions::default_accept_every(accept_by_sim > 0),
             trust: self.trust,
             ..FitOptions::default()
         }

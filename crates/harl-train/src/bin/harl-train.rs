@@ -902,7 +902,8 @@ fn main() {
                 },
                 cql_lagrange,
                 accept_by_sim: accept_by_sim.unwrap_or(0),
-                accept_every: accept_every.unwrap_or(if accept_by_sim.is_some() { 100 } else { 1 }),
+                accept_every: accept_every
+                    .unwrap_or(FitOptions::default_accept_every(accept_by_sim.is_some())),
                 trust,
                 expectile,
                 temperature,
