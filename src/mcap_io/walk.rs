@@ -1,19 +1,23 @@
 //! Every record of a log file as a stream, each message with its channel (topic,
 //! message encoding, schema): what the commands that read harl's output (`quality`,
-//! `compare`, `report`) walk through. A log is a path or, with the `cloud` feature, an
-//! object URL (streamed).
+//! `compare`, `report`, harl-train's dataset) walk through. A log is a path or, with the
+//! `cloud` feature, an object URL (streamed), or any byte source ([`each_in`]).
 
 use std::collections::{BTreeMap, HashMap};
+use std::io::Read;
+use std::ops::ControlFlow;
 use std::path::Path;
 use std::sync::Arc;
 
-use super::{Item, RecordReader};
+use super::{Item, ReadError, RecordReader};
 use crate::decode::Schema;
 use crate::error::Error;
 
 /// A channel of the log.
 #[derive(Debug, Clone)]
 pub struct Chan {
+    /// The channel's id in this log.
+    pub id: u16,
     /// Topic.
     pub topic: String,
     /// Message encoding.
@@ -26,19 +30,36 @@ pub struct Chan {
 pub fn each(path: &Path, f: &mut dyn FnMut(Record<'_>) -> Result<(), Error>) -> Result<(), Error> {
     let file = path.display().to_string();
     let input = crate::files::open_input(&file)?.reader;
-    let mut reader = RecordReader::new(std::io::BufReader::with_capacity(1 << 20, input));
+    each_in(
+        std::io::BufReader::with_capacity(1 << 20, input),
+        |source| Error::Read {
+            file: file.clone(),
+            source,
+        },
+        &mut |r| f(r).map(|()| ControlFlow::Continue(())),
+    )
+}
+
+/// Every record of the log `source` holds, as [`each`] hands them on, until `f` breaks;
+/// `read_error` makes a read failure into the caller's error. Messages on a channel the
+/// log never declared are skipped.
+pub fn each_in<R: Read, E>(
+    source: R,
+    read_error: impl Fn(ReadError) -> E,
+    f: &mut dyn FnMut(Record<'_>) -> Result<ControlFlow<()>, E>,
+) -> Result<(), E> {
+    let mut reader = RecordReader::new(source);
     let mut schemas: HashMap<u16, Schema> = HashMap::new();
     let mut channels: HashMap<u16, Chan> = HashMap::new();
     loop {
-        match reader.next_item() {
-            Ok(None) => return Ok(()),
-            Err(source) => return Err(Error::Read { file, source }),
-            Ok(Some(Item::Schema {
+        let flow = match reader.next_item().map_err(&read_error)? {
+            None => return Ok(()),
+            Some(Item::Schema {
                 id,
                 name,
                 encoding,
                 data,
-            })) => {
+            }) => {
                 schemas.insert(
                     id,
                     Schema {
@@ -47,29 +68,34 @@ pub fn each(path: &Path, f: &mut dyn FnMut(Record<'_>) -> Result<(), Error>) -> 
                         data,
                     },
                 );
+                ControlFlow::Continue(())
             }
-            Ok(Some(Item::Channel {
+            Some(Item::Channel {
                 id,
                 schema_id,
                 topic,
                 message_encoding,
                 ..
-            })) => {
+            }) => {
                 let chan = Chan {
+                    id,
                     topic,
                     encoding: message_encoding,
                     schema: schemas.get(&schema_id).cloned(),
                 };
-                f(Record::Channel(&chan))?;
+                let flow = f(Record::Channel(&chan))?;
                 channels.insert(id, chan);
+                flow
             }
-            Ok(Some(Item::Message { header, data })) => {
-                if let Some(chan) = channels.get(&header.channel_id) {
-                    f(Record::Message(chan, header.log_time, &data))?;
-                }
-            }
-            Ok(Some(Item::Metadata { name, metadata })) => f(Record::Metadata(&name, &metadata))?,
-            Ok(Some(_)) => {}
+            Some(Item::Message { header, data }) => match channels.get(&header.channel_id) {
+                Some(chan) => f(Record::Message(chan, header.log_time, &data))?,
+                None => ControlFlow::Continue(()),
+            },
+            Some(Item::Metadata { name, metadata }) => f(Record::Metadata(&name, &metadata))?,
+            Some(_) => ControlFlow::Continue(()),
+        };
+        if flow.is_break() {
+            return Ok(());
         }
     }
 }

@@ -20,11 +20,12 @@
 
 use std::collections::BTreeMap;
 use std::io::Read;
+use std::ops::ControlFlow;
 use std::sync::Arc;
 
 use harl::Config;
-use harl::decode::{ChannelDecoder, Decoded, Role, Schema};
-use harl::mcap_io::{Item, RecordReader};
+use harl::decode::{ChannelDecoder, Decoded, Role};
+use harl::mcap_io::walk::{self, Record};
 use harl::proto::harl::v1::{Episode, RewardLabel, episode};
 use prost::Message as _;
 
@@ -239,10 +240,8 @@ impl<'a> DatasetReader<'a> {
         file: &str,
         sink: &mut dyn FnMut(Transition),
     ) -> Result<(), DatasetError> {
-        let config = &self.options.config;
-        let topics = &config.topics;
-        let mut reader = RecordReader::new(source);
-        let mut schemas: BTreeMap<u16, Schema> = BTreeMap::new();
+        let options = self.options;
+        let (config, topics) = (&options.config, &options.config.topics);
         let mut channels: BTreeMap<u16, ChannelKind> = BTreeMap::new();
         let mut seen = (false, false, false);
         let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
@@ -256,42 +255,21 @@ impl<'a> DatasetReader<'a> {
             file: file.to_string(),
             message,
         };
-        loop {
-            let item = reader.next_item().map_err(|source| DatasetError::Read {
-                file: file.to_string(),
-                source,
-            })?;
-            let Some(item) = item else { break };
-            match item {
-                Item::Schema {
-                    id,
-                    name,
-                    encoding,
-                    data,
-                } => {
-                    schemas.insert(
-                        id,
-                        Schema {
-                            name,
-                            encoding,
-                            data,
-                        },
-                    );
-                }
-                Item::Channel {
-                    id,
-                    schema_id,
-                    topic,
-                    message_encoding,
-                    ..
-                } => {
-                    let kind = if topic == topics.reward {
+        let read_error = |source| DatasetError::Read {
+            file: file.to_string(),
+            source,
+        };
+        walk::each_in(source, read_error, &mut |record| {
+            match record {
+                Record::Channel(chan) => {
+                    let topic = &chan.topic;
+                    let kind = if *topic == topics.reward {
                         seen.2 = true;
-                        Some(ChannelKind::Reward(message_encoding.clone()))
+                        Some(ChannelKind::Reward(chan.encoding.clone()))
                     } else if topic == "/sim/episode" {
                         Some(ChannelKind::Episode)
                     } else {
-                        match Role::of_topic(&topic, config) {
+                        match Role::of_topic(topic, config) {
                             Some(role @ (Role::Camera | Role::Semantic | Role::Collision)) => {
                                 if role == Role::Camera {
                                     seen.0 = true;
@@ -301,9 +279,9 @@ impl<'a> DatasetReader<'a> {
                                 }
                                 let d = ChannelDecoder::new(
                                     role,
-                                    &topic,
-                                    &message_encoding,
-                                    schemas.get(&schema_id),
+                                    topic,
+                                    &chan.encoding,
+                                    chan.schema.as_ref(),
                                     config,
                                 )
                                 .map_err(|e| decode_error(e.to_string()))?;
@@ -313,21 +291,20 @@ impl<'a> DatasetReader<'a> {
                         }
                     };
                     if let Some(kind) = kind {
-                        channels.insert(id, kind);
+                        channels.insert(chan.id, kind);
                     }
                 }
-                Item::Metadata { name, metadata } => {
+                Record::Metadata(name, metadata) => {
                     if name == "harl.simulate"
                         && let Some(seed) = metadata.get("seed").and_then(|s| s.parse().ok())
                     {
                         self.report.sim_seeds.insert(seed);
                     }
                 }
-                Item::Message { header, data } => {
-                    let Some(kind) = channels.get(&header.channel_id) else {
-                        continue;
+                Record::Message(chan, t, data) => {
+                    let Some(kind) = channels.get(&chan.id) else {
+                        return Ok(ControlFlow::Continue(()));
                     };
-                    let t = header.log_time;
                     let slot = pending.entry(t).or_default();
                     let mut labelled = false;
                     match kind {
@@ -364,13 +341,12 @@ impl<'a> DatasetReader<'a> {
                                 if slot.image.is_none() {
                                     waiting += 1;
                                 }
-                                slot.image = Some((header.channel_id, data));
+                                slot.image = Some((chan.id, data.clone()));
                             }
-                            Role::Semantic => slot.map = Some((header.channel_id, data)),
+                            Role::Semantic => slot.map = Some((chan.id, data.clone())),
                             _ => {
-                                let v = d
-                                    .decode(t, &data)
-                                    .map_err(|e| decode_error(e.to_string()))?;
+                                let v =
+                                    d.decode(t, data).map_err(|e| decode_error(e.to_string()))?;
                                 if let Decoded::Scalar(v) = v
                                     && v > 0.5
                                 {
@@ -394,9 +370,9 @@ impl<'a> DatasetReader<'a> {
                         }
                     }
                 }
-                _ => {}
             }
-        }
+            Ok(ControlFlow::Continue(()))
+        })?;
         for (topic, ok, what) in [
             (&topics.camera, seen.0, "camera frames"),
             (&topics.semantic, seen.1, "semantic maps"),

@@ -12,11 +12,12 @@
 
 use std::collections::BTreeMap;
 use std::io::Read;
+use std::ops::ControlFlow;
 use std::sync::Arc;
 
 use harl::Config;
-use harl::decode::{ChannelDecoder, Decoded, Role, Schema};
-use harl::mcap_io::{Item, RecordReader};
+use harl::decode::{ChannelDecoder, Decoded, Role};
+use harl::mcap_io::walk::{self, Record};
 use harl::proto::harl::v1::{Episode, episode};
 use prost::Message as _;
 
@@ -144,12 +145,10 @@ impl<'a> FrameReader<'a> {
         file: &str,
         sink: &mut dyn FnMut(&Pair) -> Result<bool, String>,
     ) -> Result<(), String> {
-        let topics = &self.config.topics;
-        let mut reader = RecordReader::new(source);
-        let mut schemas: BTreeMap<u16, Schema> = BTreeMap::new();
+        let config = self.config;
         let mut decoders = Decoders {
             channels: BTreeMap::new(),
-            config: self.config.clone(),
+            config: config.clone(),
             file: file.to_string(),
         };
         let mut episode_channel = None;
@@ -157,45 +156,22 @@ impl<'a> FrameReader<'a> {
         let mut episode = self.counts.per_episode.len() as u64;
         self.counts.per_episode.push(0);
         let mut seen = (false, false);
-        loop {
-            let item = reader.next_item().map_err(|e| format!("{file}: {e}"))?;
-            let Some(item) = item else { break };
-            match item {
-                Item::Schema {
-                    id,
-                    name,
-                    encoding,
-                    data,
-                } => {
-                    schemas.insert(
-                        id,
-                        Schema {
-                            name,
-                            encoding,
-                            data,
-                        },
-                    );
-                }
-                Item::Channel {
-                    id,
-                    schema_id,
-                    topic,
-                    message_encoding,
-                    ..
-                } => {
-                    if topic == "/sim/episode" {
-                        episode_channel = Some(id);
-                        continue;
-                    }
-                    if let Some(role @ (Role::Camera | Role::Semantic)) =
-                        Role::of_topic(&topic, self.config)
+        let read_error = |e| format!("{file}: {e}");
+        let mut stopped = false;
+        walk::each_in(source, read_error, &mut |record| {
+            match record {
+                Record::Channel(chan) => {
+                    if chan.topic == "/sim/episode" {
+                        episode_channel = Some(chan.id);
+                    } else if let Some(role @ (Role::Camera | Role::Semantic)) =
+                        Role::of_topic(&chan.topic, config)
                     {
                         let d = ChannelDecoder::new(
                             role,
-                            &topic,
-                            &message_encoding,
-                            schemas.get(&schema_id),
-                            self.config,
+                            &chan.topic,
+                            &chan.encoding,
+                            chan.schema.as_ref(),
+                            config,
                         )
                         .map_err(|e| format!("{file}: {e}"))?;
                         if role == Role::Camera {
@@ -203,12 +179,11 @@ impl<'a> FrameReader<'a> {
                         } else {
                             seen.1 = true;
                         }
-                        decoders.channels.insert(id, (role, d));
+                        decoders.channels.insert(chan.id, (role, d));
                     }
                 }
-                Item::Message { header, data } => {
-                    let t = header.log_time;
-                    if Some(header.channel_id) == episode_channel {
+                Record::Message(chan, t, data) => {
+                    if Some(chan.id) == episode_channel {
                         let marker = Episode::decode(&data[..]).map_err(|e| {
                             format!("{file}: /sim/episode message at log_time {t} ns: expected harl.v1.Episode, found {e}")
                         })?;
@@ -220,15 +195,15 @@ impl<'a> FrameReader<'a> {
                             episode += 1;
                             self.counts.per_episode.push(0);
                         }
-                        continue;
+                        return Ok(ControlFlow::Continue(()));
                     }
-                    let Some((role, _)) = decoders.channels.get(&header.channel_id) else {
-                        continue;
+                    let Some((role, _)) = decoders.channels.get(&chan.id) else {
+                        return Ok(ControlFlow::Continue(()));
                     };
                     let slot = waiting.entry(t).or_default();
                     match role {
-                        Role::Camera => slot.image = Some((header.channel_id, data)),
-                        _ => slot.map = Some((header.channel_id, data)),
+                        Role::Camera => slot.image = Some((chan.id, data.clone())),
+                        _ => slot.map = Some((chan.id, data.clone())),
                     }
                     if let Some(w) = waiting.get(&t)
                         && w.image.is_some()
@@ -236,7 +211,8 @@ impl<'a> FrameReader<'a> {
                     {
                         let w = waiting.remove(&t).expect("just seen");
                         if !self.emit(episode, t, w, &decoders, sink)? {
-                            return Ok(());
+                            stopped = true;
+                            return Ok(ControlFlow::Break(()));
                         }
                     }
                     while waiting.len() > MAX_UNPAIRED {
@@ -244,9 +220,14 @@ impl<'a> FrameReader<'a> {
                         self.counts.unpaired += 1;
                     }
                 }
-                _ => {}
+                Record::Metadata(..) => {}
             }
+            Ok(ControlFlow::Continue(()))
+        })?;
+        if stopped {
+            return Ok(());
         }
+        let topics = &config.topics;
         if !seen.0 || !seen.1 {
             let (topic, what) = if seen.0 {
                 (&topics.semantic, "ground-truth semantic maps")
