@@ -9,9 +9,10 @@ to d3rlpy as an MDPDataset and times d3rlpy's algorithm with its defaults (2x256
 IQL: expectile 0.7, temperature 3.0, Adam 3e-4; CQL: 10 sampled actions, conservative
 weight 5, alpha fixed as harl-train's default (alpha_learning_rate 0); TD3+BC: alpha
 2.5, actor every second step) for the same number of steps, with torch on 2 threads
-and on 1. Set-up (dataset building, network creation) is outside both timings. It also
-prints the roofline both sides share: torch's (MKL or OpenBLAS) float32 matrix product
-on 2 threads at the MLP's shapes and at 1024^3, in GFLOP/s.
+and on 1; harl-train a second time with glibc's allocator defaults
+(HARL_TRAIN_MALLOC=default). Set-up (dataset building, network creation) is outside
+the timings. It also prints the roofline both sides share: torch's (MKL or OpenBLAS)
+float32 matrix product on 2 threads at the MLP's shapes and at 1024^3, in GFLOP/s.
 
     python3 tools/fit_speed.py --harl-train target/release/harl-train \
         --encoder ENC_DIR --data LOG... [--algos iql cql td3bc] [--steps 2000] \
@@ -43,7 +44,9 @@ def sha256(path):
 RECORD = np.dtype([("obs", "<u4"), ("next", "<u4"), ("action", "<f4"), ("reward", "<f4"), ("word", "<u4")])
 
 
-def load_entries(cache, logs, encoder):
+def load_entries(cache, logs, encoder, dim):
+    """The cached rows of `logs` under `encoder` with attention, `dim` floats a row (the
+    cache also keeps the entries of other feature settings, such as --risk-features)."""
     want = {sha256(p) for p in logs}
     enc = sha256(os.path.join(encoder, "encoder.safetensors"))
     obs, act, rew, term, tout = [], [], [], [], []
@@ -53,7 +56,8 @@ def load_entries(cache, logs, encoder):
         if not os.path.exists(meta_path):
             continue
         meta = json.load(open(meta_path))
-        if meta["log_sha256"] not in want or meta["encoder_sha256"] != enc or not meta["attention"]:
+        if (meta["log_sha256"] not in want or meta["log_sha256"] in found
+                or meta["encoder_sha256"] != enc or not meta["attention"] or meta["feature_dim"] != dim):
             continue
         found.add(meta["log_sha256"])
         d = meta["feature_dim"]
@@ -131,15 +135,19 @@ def main():
         cache = os.environ.get("HARL_CACHE_DIR") or os.path.join(tmp, "cache")
         for algo in args.algos:
             d3rlpy_config(algo, args.batch_size)
-            out = os.path.join(tmp, algo)
-            subprocess.run([args.harl_train, "fit", "--algo", algo, "--encoder", args.encoder,
-                            "--data", *args.data, "--out", out, "--steps", str(args.steps),
-                            "--batch-size", str(args.batch_size), "--cache", cache,
-                            "--checkpoint-every", str(args.steps)], check=True)
-            summary = json.load(open(os.path.join(out, "summary.json")))
-            arrays = load_entries(cache, args.data, args.encoder)
-            ours = summary["steps_per_s"]
-            row = {"harl_train_steps_per_s": ours}
+            row = {}
+            for malloc in ("tuned", "default"):
+                out = os.path.join(tmp, f"{algo}-{malloc}")
+                env = dict(os.environ, HARL_TRAIN_MALLOC=malloc)
+                subprocess.run([args.harl_train, "fit", "--algo", algo, "--encoder", args.encoder,
+                                "--data", *args.data, "--out", out, "--steps", str(args.steps),
+                                "--batch-size", str(args.batch_size), "--cache", cache,
+                                "--checkpoint-every", str(args.steps)], check=True, env=env)
+                summary = json.load(open(os.path.join(out, "summary.json")))
+                key = "harl_train_steps_per_s" if malloc == "tuned" else "harl_train_glibc_defaults_steps_per_s"
+                row[key] = summary["steps_per_s"]
+            arrays = load_entries(cache, args.data, args.encoder, summary["feature_dim"])
+            ours = row["harl_train_steps_per_s"]
             for threads in (2, 1):
                 row[f"d3rlpy_{threads}_threads_steps_per_s"] = d3rlpy_steps_per_s(
                     algo, arrays, args.steps, args.batch_size, threads)

@@ -1104,3 +1104,69 @@ fn bad_input_gets_one_line_and_the_documented_status() {
         "{err}"
     );
 }
+
+/// `GLIBC_TUNABLES` as `harl-train ARGS` (run with `env` added) holds it once it has
+/// started, read from /proc while it runs, and its exit status.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn running_tunables(args: &[String], env: &[(&str, &str)]) -> (Option<String>, i32) {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_harl-train"));
+    command
+        .args(args)
+        .env("HARL_CACHE_DIR", fixture().dir.join("cache"))
+        .env_remove(harl_train::malloc::VARIABLE)
+        .env_remove(harl_train::malloc::CHOICE)
+        .envs(env.iter().copied())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+    let mut child = command.spawn().expect("run harl-train");
+    let environ = format!("/proc/{}/environ", child.id());
+    let mut last = None;
+    loop {
+        // Read before asking whether it ended: a finished child's environ reads empty.
+        if let Ok(bytes) = std::fs::read(&environ)
+            && let Some(entry) = bytes
+                .split(|&b| b == 0)
+                .map(String::from_utf8_lossy)
+                .find_map(|e| e.strip_prefix("GLIBC_TUNABLES=").map(str::to_string))
+        {
+            last = Some(entry);
+        }
+        if let Some(status) = child.try_wait().expect("wait") {
+            return (last, status.code().unwrap_or(-1));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+}
+
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[test]
+fn the_trainer_restarts_itself_with_the_allocator_tuned_unless_the_user_chose() {
+    use harl_train::malloc::{CHOICE, TUNABLES, VARIABLE};
+    let _serial = serial();
+    let f = fixture();
+    let (log, encoder) = (f.log.display().to_string(), f.encoder.display().to_string());
+    let fit = |out: &str| {
+        let out = f.dir.join(out).display().to_string();
+        let args = ["fit", "--algo", "bc", "--steps", "300", "--data", &log];
+        let args = args
+            .into_iter()
+            .chain(["--encoder", &encoder, "--out", &out]);
+        args.map(String::from).collect::<Vec<_>>()
+    };
+    let (seen, code) = running_tunables(&fit("malloc-tuned"), &[]);
+    assert_eq!(code, 0);
+    // glibc (2.36 here) rewrites the variable as it starts and the process's own copy
+    // may keep only the first entry; the allocator has both (README, "Training speed").
+    let seen = seen.expect("harl-train restarted with GLIBC_TUNABLES");
+    assert!(
+        seen.starts_with("glibc.malloc.mmap_threshold=33554432") && TUNABLES.starts_with(&seen),
+        "{seen}"
+    );
+    assert!(f.dir.join("malloc-tuned/summary.json").exists());
+    // The user's own allocator setting stays as it is; `default` keeps glibc's.
+    let own = "glibc.malloc.trim_threshold=131072";
+    let (seen, code) = running_tunables(&fit("malloc-own"), &[(VARIABLE, own)]);
+    assert_eq!((seen.as_deref(), code), (Some(own), 0));
+    let (seen, code) = running_tunables(&fit("malloc-default"), &[(CHOICE, "default")]);
+    assert_eq!((seen, code), (None, 0));
+}

@@ -779,6 +779,7 @@ fn dataset(data: &[PathBuf], gap_s: f64, json: bool) -> Result<(), Failure> {
 }
 
 fn main() {
+    harl_train::malloc::restart_tuned();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dataset { data, gap_s, json } => dataset(&data, gap_s, json),
