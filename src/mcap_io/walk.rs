@@ -38,22 +38,24 @@ pub fn each(path: &Path, f: &mut dyn FnMut(Record<'_>) -> Result<(), Error>) -> 
         },
         &mut |r| f(r).map(|()| ControlFlow::Continue(())),
     )
+    .map(|_| ())
 }
 
 /// Every record of the log `source` holds, as [`each`] hands them on, until `f` breaks;
 /// `read_error` makes a read failure into the caller's error. Messages on a channel the
-/// log never declared are skipped.
+/// log never declared are skipped. `Break` when `f` stopped the walk, `Continue` when
+/// the log ended.
 pub fn each_in<R: Read, E>(
     source: R,
     read_error: impl Fn(ReadError) -> E,
     f: &mut dyn FnMut(Record<'_>) -> Result<ControlFlow<()>, E>,
-) -> Result<(), E> {
+) -> Result<ControlFlow<()>, E> {
     let mut reader = RecordReader::new(source);
     let mut schemas: HashMap<u16, Schema> = HashMap::new();
     let mut channels: HashMap<u16, Chan> = HashMap::new();
     loop {
         let flow = match reader.next_item().map_err(&read_error)? {
-            None => return Ok(()),
+            None => return Ok(ControlFlow::Continue(())),
             Some(Item::Schema {
                 id,
                 name,
@@ -95,7 +97,7 @@ pub fn each_in<R: Read, E>(
             Some(_) => ControlFlow::Continue(()),
         };
         if flow.is_break() {
-            return Ok(());
+            return Ok(flow);
         }
     }
 }

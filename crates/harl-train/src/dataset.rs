@@ -259,7 +259,8 @@ impl<'a> DatasetReader<'a> {
             file: file.to_string(),
             source,
         };
-        walk::each_in(source, read_error, &mut |record| {
+        // The callback never breaks: the walk reads the log to its end.
+        let _ = walk::each_in(source, read_error, &mut |record| {
             match record {
                 Record::Channel(chan) => {
                     let topic = &chan.topic;

@@ -6,10 +6,10 @@
 //! on its own, or it leaves more than the trim threshold free at the heap's top), so
 //! the next step's tensor of the same size faults in every page afresh: 3.6 million
 //! minor faults in 150 CQL steps. With the mmap threshold at its 32 MiB ceiling and
-//! the heap never trimmed the blocks stay in the heap and are reused (33 thousand
-//! faults, the step 1.5x as fast; the segmentation model's steps 1.25x; README,
-//! "Training speed"). Blocks above 32 MiB (the feature tables) are still mapped and
-//! returned one by one; the heap keeps what the busiest step needed.
+//! the heap never trimmed the blocks stay in the heap and are reused (34 thousand
+//! faults, the step 1.7x as fast by `tools/fit_speed.py`; the segmentation model's
+//! steps 1.25x; README, "The allocator"). Blocks above 32 MiB (the feature tables) are
+//! still mapped and returned one by one; the heap keeps what the busiest step needed.
 //!
 //! glibc reads these settings only as a process starts (`GLIBC_TUNABLES`), and the
 //! workspace forbids unsafe code (`mallopt`), so `harl-train` restarts itself once,

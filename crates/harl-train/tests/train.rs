@@ -1156,7 +1156,7 @@ fn the_trainer_restarts_itself_with_the_allocator_tuned_unless_the_user_chose() 
     let (seen, code) = running_tunables(&fit("malloc-tuned"), &[]);
     assert_eq!(code, 0);
     // glibc (2.36 here) rewrites the variable as it starts and the process's own copy
-    // may keep only the first entry; the allocator has both (README, "Training speed").
+    // may keep only the first entry; the allocator has both (README, "The allocator").
     let seen = seen.expect("harl-train restarted with GLIBC_TUNABLES");
     assert!(
         seen.starts_with("glibc.malloc.mmap_threshold=33554432") && TUNABLES.starts_with(&seen),

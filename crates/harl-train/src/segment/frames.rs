@@ -157,8 +157,7 @@ impl<'a> FrameReader<'a> {
         self.counts.per_episode.push(0);
         let mut seen = (false, false);
         let read_error = |e| format!("{file}: {e}");
-        let mut stopped = false;
-        walk::each_in(source, read_error, &mut |record| {
+        let flow = walk::each_in(source, read_error, &mut |record| {
             match record {
                 Record::Channel(chan) => {
                     if chan.topic == "/sim/episode" {
@@ -211,7 +210,6 @@ impl<'a> FrameReader<'a> {
                     {
                         let w = waiting.remove(&t).expect("just seen");
                         if !self.emit(episode, t, w, &decoders, sink)? {
-                            stopped = true;
                             return Ok(ControlFlow::Break(()));
                         }
                     }
@@ -224,7 +222,7 @@ impl<'a> FrameReader<'a> {
             }
             Ok(ControlFlow::Continue(()))
         })?;
-        if stopped {
+        if flow.is_break() {
             return Ok(());
         }
         let topics = &config.topics;
