@@ -65,6 +65,8 @@ pub struct FitOptions {
     pub expectile: f64,
     /// IQL: the inverse temperature of the advantage weights.
     pub temperature: f64,
+    /// TD3+BC: the weight of the Q term against the BC term.
+    pub alpha: f64,
 }
 
 impl Default for FitOptions {
@@ -90,6 +92,7 @@ impl Default for FitOptions {
             trust: algo::BppoHyper::default().trust,
             expectile: Hyper::default().expectile,
             temperature: Hyper::default().temperature,
+            alpha: algo::Td3BcHyper::default().alpha,
         }
     }
 }
@@ -133,6 +136,12 @@ impl FitOptions {
             return Err(format!(
                 "--temperature: expected a positive number, found {}",
                 self.temperature
+            ));
+        }
+        if !(self.alpha >= 0.0 && self.alpha.is_finite()) {
+            return Err(format!(
+                "--alpha: expected a number at least 0, found {}",
+                self.alpha
             ));
         }
         if !(self.trust >= 0.0 && self.trust.is_finite()) {
@@ -621,6 +630,7 @@ pub fn fit(
     hyper.bppo.accept_by_sim = options.accept_by_sim;
     hyper.bppo.accept_every = options.accept_every.max(1);
     hyper.bppo.trust = options.trust;
+    hyper.td3bc.alpha = options.alpha;
     let history = options.history;
     let dim = history.dim(set.feature_dim);
     let norm = normalisation(set, history, &train)?;
@@ -926,6 +936,22 @@ mod tests {
                 "{expectile} {temperature}"
             );
         }
+    }
+
+    #[test]
+    fn a_negative_or_infinite_alpha_is_refused() {
+        for alpha in [-0.5, f64::INFINITY, f64::NAN] {
+            let o = FitOptions {
+                alpha,
+                ..FitOptions::default()
+            };
+            assert!(o.validate().unwrap_err().starts_with("--alpha"), "{alpha}");
+        }
+        let o = FitOptions {
+            alpha: 0.0,
+            ..FitOptions::default()
+        };
+        o.validate().unwrap();
     }
 
     #[test]

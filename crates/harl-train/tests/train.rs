@@ -1052,6 +1052,14 @@ fn bad_input_gets_one_line_and_the_documented_status() {
         "{err}"
     );
     assert!(!out.exists(), "nothing written for a refused run");
+    // A TD3+BC weight that is no number at least 0: exit 2, naming the flag.
+    let (code, err) = iql_with("--alpha", "inf");
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("--alpha") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written for a refused run");
     // Risk inputs that are neither a method nor a configuration file: exit 2.
     let (code, err) = iql_with("--risk-features", "no-such-config.toml");
     assert_eq!(code, 2, "{err}");

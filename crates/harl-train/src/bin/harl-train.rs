@@ -218,6 +218,10 @@ enum Command {
         /// higher imitates only the best actions).
         #[arg(long, default_value_t = FitOptions::default().temperature)]
         temperature: f64,
+        /// TD3+BC: the weight of the Q term against the behaviour cloning term (the
+        /// authors' 2.5; higher follows the critic more, 0 is behaviour cloning).
+        #[arg(long, default_value_t = FitOptions::default().alpha)]
+        alpha: f64,
     },
     /// The collision test: the policy drives the simulator.
     Eval {
@@ -879,6 +883,7 @@ fn main() {
             trust,
             expectile,
             temperature,
+            alpha,
         } => {
             let options = FitOptions {
                 algo: match algo {
@@ -908,6 +913,7 @@ fn main() {
                 trust,
                 expectile,
                 temperature,
+                alpha,
             };
             fit_cmd(
                 &data,
