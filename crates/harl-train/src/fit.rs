@@ -683,7 +683,7 @@ pub fn fit(
         })?;
         if old != config_text {
             return Err(FitError::Usage(format!(
-                "{}: cannot resume: the run there has another configuration (algorithm, data, encoder or seed differ)",
+                "{}: cannot resume: the run there has another configuration (algorithm, hyper-parameters, data, encoder or seed differ)",
                 out.join("config.toml").display()
             )));
         }

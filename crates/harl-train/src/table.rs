@@ -140,6 +140,8 @@ pub struct TableOptions {
     pub accept_by_sim: u64,
     /// BPPO cells: the off-policy acceptance's trust region (`fit --trust`).
     pub trust: f64,
+    /// TD3+BC cells: the weight of the critic's term (`fit --alpha`).
+    pub alpha: f64,
 }
 
 impl TableOptions {
@@ -160,6 +162,7 @@ impl TableOptions {
             accept_by_sim,
             accept_every: FitOptions::default_accept_every(accept_by_sim > 0),
             trust: self.trust,
+            alpha: self.alpha,
             ..FitOptions::default()
         }
     }
@@ -380,7 +383,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn acceptance_flags_reach_the_bppo_cells_alone() {
+    fn acceptance_flags_reach_the_bppo_cells_alone_and_alpha_the_td3bc_cells() {
         let options = TableOptions {
             out: PathBuf::from("t"),
             steps: 30_000,
@@ -391,10 +394,13 @@ mod tests {
             eval_seed: 1,
             accept_by_sim: 3,
             trust: 0.5,
+            alpha: 5.0,
         };
         let bppo = options.fit_options(AlgoKind::Bppo, Labels::Uds, true);
         assert_eq!((bppo.accept_by_sim, bppo.accept_every), (3, 100));
         assert_eq!(bppo.trust, 0.5);
+        let td3bc = options.fit_options(AlgoKind::Td3Bc, Labels::Gen, false);
+        assert_eq!(td3bc.alpha, 5.0);
         assert_eq!(bppo.uds, Some(0.5));
         assert!(bppo.resume);
         assert_eq!(bppo.out, PathBuf::from("t/runs/bppo-uds"));

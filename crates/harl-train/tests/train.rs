@@ -572,6 +572,7 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
         eval_seed: harl_train::eval::DEFAULT_SEED,
         accept_by_sim: 0,
         trust: 1.0,
+        alpha: 2.5,
     };
     let mut stages = Vec::new();
     let mut ticks = 0u64;

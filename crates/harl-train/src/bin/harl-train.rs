@@ -323,6 +323,9 @@ enum Command {
         /// BPPO cells: the off-policy acceptance's trust region, as for `fit`.
         #[arg(long, value_name = "S", default_value_t = FitOptions::default().trust)]
         trust: f64,
+        /// TD3+BC cells: the weight of the critic's term, as for `fit`.
+        #[arg(long, default_value_t = FitOptions::default().alpha)]
+        alpha: f64,
         /// Every run reads harl's risk tracker too (as for `fit`).
         #[arg(long, value_name = "paper|motion|FILE", value_parser = RiskInputs::parse)]
         risk_features: Option<RiskInputs>,
@@ -936,6 +939,7 @@ fn main() {
             eval_seed,
             accept_by_sim,
             trust,
+            alpha,
             risk_features,
             cache,
             gap_s,
@@ -950,6 +954,7 @@ fn main() {
                 eval_seed,
                 accept_by_sim: accept_by_sim.unwrap_or(0),
                 trust,
+                alpha,
             };
             table_cmd(&data, encoder, &options, risk_features, cache, gap_s)
         }
