@@ -1,11 +1,15 @@
 #!/usr/bin/env python3
 """How well off-policy evaluation ranks policies: Spearman's rank correlation between
-`harl-train ope --json` estimates and `harl-train eval --json` mean success rates.
+`harl-train ope --json` estimates and `harl-train eval --json` mean success rates, and
+between the estimates and the mean share of episodes without a collision (the labels'
+reward charges for collisions and for speed near hazards but pays nothing for arriving,
+so FQE in their units does not count a timeout as a failure).
 
     python3 tools/ope_rank.py NAME=OPE.json,EVAL.json [NAME=OPE.json,EVAL.json ...]
 
-Prints one line per policy (estimate, its 95 % interval, mean success over the eval's
-settings) and the correlation over all of them (tied values share their mean rank).
+Prints one line per policy (estimate, its 95 % interval, mean success and collision
+rate over the eval's settings) and both correlations over all of them (tied values
+share their mean rank).
 """
 
 import json
@@ -46,14 +50,22 @@ def main():
             ope = json.load(f)
         with open(eval_path) as f:
             cells = json.load(f)["cells"]
-        success = sum(c["success"] for c in cells) / len(cells)
-        rows.append((name, ope["estimate"], ope["low"], ope["high"], success))
+        # Rounded so that equal rates of different settings tie.
+        success = round(sum(c["success"] for c in cells) / len(cells), 9)
+        collision = round(sum(c["collision"] for c in cells) / len(cells), 9)
+        rows.append((name, ope["estimate"], ope["low"], ope["high"], success, collision))
     if len(rows) < 3:
         sys.exit("ope_rank: expected at least three policies")
-    for name, est, lo, hi, success in sorted(rows, key=lambda r: r[4]):
-        print(f"{name:24s} FQE {est:8.3f} [{lo:8.3f}, {hi:8.3f}]  success {100 * success:5.1f} %")
-    rho = pearson(ranks([r[1] for r in rows]), ranks([r[4] for r in rows]))
+    for name, est, lo, hi, success, collision in sorted(rows, key=lambda r: r[4]):
+        print(
+            f"{name:24s} FQE {est:8.3f} [{lo:8.3f}, {hi:8.3f}]  "
+            f"success {100 * success:5.1f} %  collision {100 * collision:5.1f} %"
+        )
+    fqe = ranks([r[1] for r in rows])
+    rho = pearson(fqe, ranks([r[4] for r in rows]))
     print(f"Spearman rank correlation over {len(rows)} policies: {rho:.3f}")
+    rho = pearson(fqe, ranks([-r[5] for r in rows]))
+    print(f"against the share of episodes without a collision: {rho:.3f}")
 
 
 if __name__ == "__main__":
