@@ -1041,26 +1041,18 @@ fn bad_input_gets_one_line_and_the_documented_status() {
             value,
         ])
     };
-    // A UDS share outside [0, 1]: exit 2.
-    let (code, err) = iql_with("--uds", "1.5");
-    assert_eq!(code, 2, "{err}");
-    assert!(err.contains("--uds"), "{err}");
-    // An IQL expectile outside (0, 1): exit 2, naming the flag.
-    let (code, err) = iql_with("--expectile", "1.5");
-    assert_eq!(code, 2, "{err}");
-    assert!(
-        err.contains("--expectile") && err.trim().lines().count() == 1,
-        "{err}"
-    );
-    assert!(!out.exists(), "nothing written for a refused run");
-    // A TD3+BC weight that is no number at least 0: exit 2, naming the flag.
-    let (code, err) = iql_with("--alpha", "inf");
-    assert_eq!(code, 2, "{err}");
-    assert!(
-        err.contains("--alpha") && err.trim().lines().count() == 1,
-        "{err}"
-    );
-    assert!(!out.exists(), "nothing written for a refused run");
+    // A flag's value out of its range: exit 2, one line naming the flag, nothing
+    // written. A UDS share outside [0, 1], an IQL expectile outside (0, 1), a TD3+BC
+    // weight that is no number at least 0.
+    for (flag, value) in [("--uds", "1.5"), ("--expectile", "1.5"), ("--alpha", "inf")] {
+        let (code, err) = iql_with(flag, value);
+        assert_eq!(code, 2, "{flag} {value}: {err}");
+        assert!(
+            err.contains(flag) && err.trim().lines().count() == 1,
+            "{flag} {value}: {err}"
+        );
+        assert!(!out.exists(), "nothing written for a refused run");
+    }
     // Risk inputs that are neither a method nor a configuration file: exit 2.
     let (code, err) = iql_with("--risk-features", "no-such-config.toml");
     assert_eq!(code, 2, "{err}");
