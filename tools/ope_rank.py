@@ -50,7 +50,7 @@ def main():
             ope = json.load(f)
         with open(eval_path) as f:
             cells = json.load(f)["cells"]
-        # Rounded so that equal rates of different settings tie.
+        # Rounded so that equal means reached by sums in another order tie.
         success = round(sum(c["success"] for c in cells) / len(cells), 9)
         collision = round(sum(c["collision"] for c in cells) / len(cells), 9)
         rows.append((name, ope["estimate"], ope["low"], ope["high"], success, collision))

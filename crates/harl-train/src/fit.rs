@@ -138,19 +138,20 @@ impl FitOptions {
                 self.temperature
             ));
         }
-        if !(self.alpha >= 0.0 && self.alpha.is_finite()) {
-            return Err(format!(
-                "--alpha: expected a number at least 0, found {}",
-                self.alpha
-            ));
-        }
-        if !(self.trust >= 0.0 && self.trust.is_finite()) {
-            return Err(format!(
-                "--trust: expected a number at least 0, found {}",
-                self.trust
-            ));
-        }
+        at_least_zero("--alpha", self.alpha)?;
+        at_least_zero("--trust", self.trust)?;
         self.history.validate()
+    }
+}
+
+/// `flag`'s value must be a finite number of at least 0.
+fn at_least_zero(flag: &str, value: f64) -> Result<(), String> {
+    if value >= 0.0 && value.is_finite() {
+        Ok(())
+    } else {
+        Err(format!(
+            "{flag}: expected a number at least 0, found {value}"
+        ))
     }
 }
 

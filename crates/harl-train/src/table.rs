@@ -399,11 +399,11 @@ mod tests {
         let bppo = options.fit_options(AlgoKind::Bppo, Labels::Uds, true);
         assert_eq!((bppo.accept_by_sim, bppo.accept_every), (3, 100));
         assert_eq!(bppo.trust, 0.5);
-        let td3bc = options.fit_options(AlgoKind::Td3Bc, Labels::Gen, false);
-        assert_eq!(td3bc.alpha, 5.0);
         assert_eq!(bppo.uds, Some(0.5));
         assert!(bppo.resume);
         assert_eq!(bppo.out, PathBuf::from("t/runs/bppo-uds"));
+        let td3bc = options.fit_options(AlgoKind::Td3Bc, Labels::Gen, false);
+        assert_eq!(td3bc.alpha, 5.0);
         let iql = options.fit_options(AlgoKind::Iql, Labels::Gen, false);
         assert_eq!(
             (iql.accept_by_sim, iql.uds),
