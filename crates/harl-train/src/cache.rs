@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use sha2::{Digest, Sha256};
 
 use crate::history::History;
+use crate::inputs::Columns;
 
 /// The version of the feature layout; part of every key.
 pub const LAYOUT: u32 = 2;
@@ -406,20 +407,38 @@ impl FeatureSet {
     }
 
     /// Reads the policy input of global row `row` into `out`
-    /// (`history.dim(feature_dim)` floats): the row, then the earlier frames'
-    /// ([`crate::history`]).
+    /// (`history.dim(columns.width())` floats): the row's `columns`, then the earlier
+    /// frames' ([`crate::history`], [`crate::inputs`]).
     pub fn read_input(
         &self,
         row: u64,
         history: History,
+        columns: &Columns,
         out: &mut [f32],
     ) -> Result<(), CacheError> {
-        let d = self.feature_dim;
-        self.read_row(row, &mut out[..d])?;
+        let d = columns.width();
+        let mut whole = vec![
+            0f32;
+            if d == self.feature_dim {
+                0
+            } else {
+                self.feature_dim
+            }
+        ];
+        let mut read = |at: u64, out: &mut [f32]| {
+            if whole.is_empty() {
+                self.read_row(at, out)
+            } else {
+                self.read_row(at, &mut whole)?;
+                columns.pick(&whole, out);
+                Ok(())
+            }
+        };
+        read(row, &mut out[..d])?;
         let mut at = row;
         for j in 1..=history.frames {
             at = self.back(at, history.stride);
-            self.read_row(at, &mut out[j * d..(j + 1) * d])?;
+            read(at, &mut out[j * d..(j + 1) * d])?;
         }
         Ok(())
     }
@@ -512,8 +531,20 @@ mod tests {
             frames: 2,
             stride: 1,
         };
-        set.read_input(5, history, &mut input).unwrap();
+        set.read_input(5, history, &Columns::all(2), &mut input)
+            .unwrap();
         assert_eq!(input, [12.0, -1.0, 11.0, -1.0, 11.0, -1.0]);
+        // The first column alone, frame by frame.
+        let first = crate::inputs::Inputs::of(&[crate::inputs::Part::Code])
+            .columns(&crate::inputs::RowLayout {
+                code: 1,
+                grid: 0,
+                risk: 0,
+            })
+            .unwrap();
+        let mut input = [0f32; 3];
+        set.read_input(5, history, &first, &mut input).unwrap();
+        assert_eq!(input, [12.0, 11.0, 11.0]);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

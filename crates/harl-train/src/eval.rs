@@ -25,6 +25,7 @@ use harl::sim::{Occlusion, Outcome, ScenarioOptions, Sim, Traffic};
 use crate::features::{Featurizer, Frame};
 use crate::fit::{POLICY_FORMAT, PolicyConfig};
 use crate::history::Memory;
+use crate::inputs::Columns;
 use crate::nets::{Actor, Critic, matrix, values};
 use crate::risk::{RiskInputs, RiskState};
 
@@ -37,6 +38,8 @@ pub struct Policy {
     pub config: PolicyConfig,
     actor: Actor,
     featurizer: Featurizer,
+    /// The columns of the featurizer's rows the policy reads.
+    columns: Columns,
     device: Device,
     /// The run's critic and the candidate actions it picks among, with
     /// [`Policy::with_q_select`].
@@ -47,6 +50,11 @@ impl Policy {
     /// The tracker whose floats the policy reads, if any.
     pub fn risk_inputs(&self) -> Option<&RiskInputs> {
         self.featurizer.risk.as_ref()
+    }
+
+    /// The columns of each feature row the policy reads.
+    pub fn columns(&self) -> &Columns {
+        &self.columns
     }
 
     /// Loads DIR (`harl-train fit` output).
@@ -91,10 +99,14 @@ impl Policy {
             .history
             .validate()
             .map_err(|e| format!("{}: history: {e}", cp.display()))?;
-        let dim = config.history.dim(featurizer.dim());
+        let columns = config
+            .inputs
+            .columns(&featurizer.layout())
+            .map_err(|e| format!("{}: inputs: {e}", cp.display()))?;
+        let dim = config.history.dim(columns.width());
         if dim != config.feature_dim {
             return Err(format!(
-                "{}: expected inputs of {} floats, the encoder and history give {dim}",
+                "{}: expected inputs of {} floats, the encoder, inputs and history give {dim}",
                 cp.display(),
                 config.feature_dim,
             ));
@@ -107,6 +119,7 @@ impl Policy {
             config,
             actor: actor.valid(),
             featurizer,
+            columns,
             device,
             select: None,
         })
@@ -139,15 +152,22 @@ impl Policy {
     }
 
     /// A policy of `config` driving with `actor`: a run's policy before it is written
-    /// (BPPO's acceptance test).
-    pub fn from_parts(config: PolicyConfig, featurizer: Featurizer, actor: Actor) -> Self {
-        Self {
+    /// (BPPO's acceptance test). Refused when the featurizer's rows lack a part the
+    /// configuration reads.
+    pub fn from_parts(
+        config: PolicyConfig,
+        featurizer: Featurizer,
+        actor: Actor,
+    ) -> Result<Self, String> {
+        let columns = config.inputs.columns(&featurizer.layout())?;
+        Ok(Self {
             config,
             actor,
             featurizer,
+            columns,
             device: Device::flex(),
             select: None,
-        }
+        })
     }
 
     /// Drives with `actor` from now on.
@@ -177,12 +197,15 @@ impl Policy {
         let d = self.config.feature_dim;
         let rows = self.featurizer.rows(frames)?;
         let mut inputs = Vec::with_capacity(frames.len() * d);
+        let mut picked = Vec::with_capacity(self.columns.width());
         for (row, memory) in rows
             .chunks_exact(self.featurizer.dim())
             .zip(memories.iter_mut())
         {
             let at = inputs.len();
-            memory.input(row, &mut inputs);
+            picked.clear();
+            self.columns.pick_into(row, &mut picked);
+            memory.input(&picked, &mut inputs);
             self.config.normalisation.apply(&mut inputs[at..]);
         }
         let b = frames.len();

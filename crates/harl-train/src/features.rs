@@ -19,6 +19,7 @@ use crate::attention;
 use crate::cache::{self, CacheError, EntryWriter, Meta, Record};
 use crate::dataset::{DatasetError, DatasetOptions, DatasetReader, Observation, Transition};
 use crate::encoder::{self, AutoEncoder, EncoderConfig};
+use crate::inputs::RowLayout;
 use crate::nets::values;
 use crate::onnx::{self, TractEncoder};
 use crate::risk::{self, RiskInputs, RiskState};
@@ -123,7 +124,16 @@ impl Featurizer {
     /// Floats per row: the code (pooled to `feature_grid`), the gain grid, the speed,
     /// then the risk inputs if any.
     pub fn dim(&self) -> usize {
-        self.config.feature_code_dim() + self.config.gain_dim() + 1 + self.risk_dim()
+        self.layout().width()
+    }
+
+    /// Floats of each part of a row ([`crate::inputs`]).
+    pub fn layout(&self) -> RowLayout {
+        RowLayout {
+            code: self.config.feature_code_dim(),
+            grid: self.config.gain_dim(),
+            risk: self.risk_dim(),
+        }
     }
 
     /// Floats of the risk inputs in a row.

@@ -21,6 +21,7 @@ use crate::algo::{self, AlgoKind, Algorithm, Batch, Hyper};
 use crate::cache::FeatureSet;
 use crate::encoder::EncoderConfig;
 use crate::history::History;
+use crate::inputs::{Columns, Inputs, RowLayout};
 use crate::nets::matrix;
 
 /// The format of a policy directory; bumped when its layout changes.
@@ -67,6 +68,8 @@ pub struct FitOptions {
     pub temperature: f64,
     /// TD3+BC: the weight of the Q term against the BC term.
     pub alpha: f64,
+    /// The parts of each row the policy reads.
+    pub inputs: Inputs,
 }
 
 impl Default for FitOptions {
@@ -93,6 +96,7 @@ impl Default for FitOptions {
             expectile: Hyper::default().expectile,
             temperature: Hyper::default().temperature,
             alpha: algo::Td3BcHyper::default().alpha,
+            inputs: Inputs::ALL,
         }
     }
 }
@@ -199,11 +203,15 @@ pub struct PolicyConfig {
     pub encoder: EncoderConfig,
     /// sha256 of the encoder's weights.
     pub encoder_sha256: String,
-    /// Floats of the policy's input: the encoder's row times (1 + `history.frames`).
+    /// Floats of the policy's input: the columns it reads of a row ([`Inputs`]) times
+    /// (1 + `history.frames`).
     pub feature_dim: usize,
     /// Earlier frames stacked into each input (none for policies written before it).
     #[serde(default)]
     pub history: History,
+    /// The parts of each row the policy reads (the whole row unless written).
+    #[serde(default, skip_serializing_if = "Inputs::is_all")]
+    pub inputs: Inputs,
     /// The risk tracker's inputs in each row (`--risk-features paper|motion`), if any.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub risk_features: Option<crate::risk::RiskFeatures>,
@@ -375,13 +383,14 @@ struct State {
 fn normalisation(
     set: &FeatureSet,
     history: History,
+    columns: &Columns,
     train: &[usize],
 ) -> Result<Normalisation, FitError> {
-    let d = history.dim(set.feature_dim);
+    let d = history.dim(columns.width());
     let (mut sum, mut sq) = (vec![0f64; d], vec![0f64; d]);
     let mut row = vec![0f32; d];
     for &i in train {
-        set.read_input(set.transitions[i].obs, history, &mut row)
+        set.read_input(set.transitions[i].obs, history, columns, &mut row)
             .map_err(|e| FitError::Io(e.to_string()))?;
         for (j, &x) in row.iter().enumerate() {
             sum[j] += f64::from(x);
@@ -423,7 +432,12 @@ fn sim_judge(
         crate::features::Featurizer::load(&prepared.encoder_dir, prepared.attention, harl.clone())
             .map_err(FitError::Input)?
             .with_risk(prepared.risk.clone());
-    // The policy is built around the first candidate and drives with each next one.
+    // The policy is built around the first candidate and drives with each next one
+    // (its inputs checked here, so that building it cannot fail).
+    config
+        .inputs
+        .columns(&featurizer.layout())
+        .map_err(FitError::Usage)?;
     let mut parts = Some((config.clone(), featurizer));
     let mut policy: Option<crate::eval::Policy> = None;
     Ok(Box::new(move |actor: &crate::nets::Actor| {
@@ -434,7 +448,8 @@ fn sim_judge(
                 p
             }
             (None, Some((config, featurizer))) => {
-                policy.insert(crate::eval::Policy::from_parts(config, featurizer, actor))
+                let built = crate::eval::Policy::from_parts(config, featurizer, actor);
+                policy.insert(built.expect("the inputs were checked before"))
             }
             (None, None) => unreachable!("the parts make the policy once"),
         };
@@ -468,6 +483,8 @@ pub struct Sampler<'a> {
     pub reward_scale: f64,
     /// Earlier frames stacked into each input.
     pub history: History,
+    /// The columns of each row read.
+    pub columns: &'a Columns,
     /// Per transition, the logged next action and the discounted return (BPPO); zeros
     /// without them.
     pub extras: Option<&'a Extras>,
@@ -522,7 +539,7 @@ pub fn extras(set: &FeatureSet, zeroed: &[bool], reward_scale: f64, discount: f6
 impl Sampler<'_> {
     /// The batch of transitions `idx`.
     pub fn batch(&self, idx: &[usize], device: &Device) -> Result<Batch, FitError> {
-        let d = self.history.dim(self.set.feature_dim);
+        let d = self.history.dim(self.columns.width());
         let n = idx.len();
         let (mut obs, mut next) = (vec![0f32; n * d], vec![0f32; n * d]);
         let (mut action, mut reward, mut mask) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
@@ -531,8 +548,8 @@ impl Sampler<'_> {
             let t = &self.set.transitions[i];
             let (o, x) = (&mut obs[k * d..(k + 1) * d], &mut next[k * d..(k + 1) * d]);
             self.set
-                .read_input(t.obs, self.history, o)
-                .and_then(|()| self.set.read_input(t.next, self.history, x))
+                .read_input(t.obs, self.history, self.columns, o)
+                .and_then(|()| self.set.read_input(t.next, self.history, self.columns, x))
                 .map_err(|e| FitError::Io(e.to_string()))?;
             self.norm.apply(o);
             self.norm.apply(x);
@@ -576,6 +593,36 @@ pub struct Prepared {
     pub data: Vec<String>,
     /// Their simulator seeds.
     pub sim_seeds: Vec<u64>,
+}
+
+impl Prepared {
+    /// Floats of each part of the rows.
+    pub fn layout(&self) -> RowLayout {
+        RowLayout {
+            code: self.encoder.0.feature_code_dim(),
+            grid: self.encoder.0.gain_dim(),
+            risk: if self.risk.is_some() {
+                crate::risk::DIM
+            } else {
+                0
+            },
+        }
+    }
+
+    /// The columns a policy reading `inputs` picks from the rows; refused when a part
+    /// is not in them (exit 2) or the cache's rows are not of this layout (exit 3).
+    pub fn columns(&self, inputs: &Inputs) -> Result<Columns, FitError> {
+        let columns = inputs.columns(&self.layout()).map_err(FitError::Usage)?;
+        if self.set.feature_dim != columns.row() && !self.set.transitions.is_empty() {
+            return Err(FitError::Input(format!(
+                "{}: expected feature rows of {} floats (the encoder's and risk inputs' layout), found {}",
+                self.data.join(", "),
+                columns.row(),
+                self.set.feature_dim
+            )));
+        }
+        Ok(columns)
+    }
 }
 
 /// Runs (or resumes) training into `options.out`. `progress(step)` hears of each step;
@@ -633,8 +680,9 @@ pub fn fit(
     hyper.bppo.trust = options.trust;
     hyper.td3bc.alpha = options.alpha;
     let history = options.history;
-    let dim = history.dim(set.feature_dim);
-    let norm = normalisation(set, history, &train)?;
+    let columns = prepared.columns(&options.inputs)?;
+    let dim = history.dim(columns.width());
+    let norm = normalisation(set, history, &columns, &train)?;
     let config = PolicyConfig {
         format: POLICY_FORMAT,
         version: env!("CARGO_PKG_VERSION").to_string(),
@@ -648,6 +696,7 @@ pub fn fit(
         encoder_sha256: prepared.encoder.1.clone(),
         feature_dim: dim,
         history,
+        inputs: options.inputs.clone(),
         risk_features: prepared.risk.as_ref().and_then(|r| r.preset()),
         risk_config: prepared.risk.as_ref().and_then(|r| r.file().cloned()),
         risk_version: crate::risk::VERSION,
@@ -715,6 +764,7 @@ pub fn fit(
         zeroed: &split.zeroed,
         reward_scale,
         history,
+        columns: &columns,
         extras: extras.as_ref(),
     };
     // Up to 1024 transitions spread evenly over a list.

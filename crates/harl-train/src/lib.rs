@@ -19,6 +19,7 @@ pub mod features;
 pub mod feed;
 pub mod fit;
 pub mod history;
+pub mod inputs;
 pub mod malloc;
 pub mod nets;
 pub mod onnx;

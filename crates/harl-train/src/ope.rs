@@ -84,11 +84,12 @@ pub fn fqe(
         ));
     }
     let config = &policy.config;
-    if config.history.dim(set.feature_dim) != config.feature_dim {
+    let columns = policy.columns();
+    if columns.row() != set.feature_dim {
         return Err(FitError::Usage(format!(
-            "expected features of {} floats for the policy, the logs' cache rows give {}",
-            config.feature_dim,
-            config.history.dim(set.feature_dim)
+            "expected feature rows of {} floats for the policy, the logs' cache rows have {}",
+            columns.row(),
+            set.feature_dim
         )));
     }
     let discount = config.hyper.discount;
@@ -103,6 +104,7 @@ pub fn fqe(
         zeroed: &zeroed,
         reward_scale: 1.0,
         history: config.history,
+        columns,
         extras: None,
     };
     let mut q = Mlp::new(dim + 1, 1, &ad);

@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 use crate::algo::AlgoKind;
 use crate::eval::{self, Policy, Report};
 use crate::fit::{self, FitError, FitOptions, Prepared};
+use crate::inputs::Inputs;
 
 /// The table's algorithms, in its order.
 pub const ALGOS: [AlgoKind; 4] = [
@@ -142,6 +143,8 @@ pub struct TableOptions {
     pub trust: f64,
     /// TD3+BC cells: the weight of the critic's term (`fit --alpha`).
     pub alpha: f64,
+    /// The parts of each row every run reads (`fit --inputs`).
+    pub inputs: Inputs,
 }
 
 impl TableOptions {
@@ -163,6 +166,7 @@ impl TableOptions {
             accept_every: FitOptions::default_accept_every(accept_by_sim > 0),
             trust: self.trust,
             alpha: self.alpha,
+            inputs: self.inputs.clone(),
             ..FitOptions::default()
         }
     }
@@ -383,7 +387,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn acceptance_flags_reach_the_bppo_cells_alone_and_alpha_the_td3bc_cells() {
+    fn each_flag_reaches_the_cells_it_is_for() {
         let options = TableOptions {
             out: PathBuf::from("t"),
             steps: 30_000,
@@ -395,6 +399,7 @@ mod tests {
             accept_by_sim: 3,
             trust: 0.5,
             alpha: 5.0,
+            inputs: Inputs::of(&[crate::inputs::Part::Speed]),
         };
         let bppo = options.fit_options(AlgoKind::Bppo, Labels::Uds, true);
         assert_eq!((bppo.accept_by_sim, bppo.accept_every), (3, 100));
@@ -405,6 +410,11 @@ mod tests {
         let td3bc = options.fit_options(AlgoKind::Td3Bc, Labels::Gen, false);
         assert_eq!(td3bc.alpha, 5.0);
         let iql = options.fit_options(AlgoKind::Iql, Labels::Gen, false);
+        assert_eq!(
+            iql.inputs.describe(),
+            "speed",
+            "every cell reads the same parts"
+        );
         assert_eq!(
             (iql.accept_by_sim, iql.uds),
             (0, None),

@@ -19,6 +19,7 @@ use harl_train::eval::{self, Policy, Setting};
 use harl_train::features::{self, Featurizer, Frame};
 use harl_train::fit::{self, FitError, FitOptions, Prepared};
 use harl_train::history::{History, Memory};
+use harl_train::inputs::{Inputs, Part};
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
 use harl_train::risk::{RiskFeatures, RiskInputs};
@@ -175,7 +176,7 @@ fn stacked_inputs_are_the_same_from_the_cache_and_from_a_live_memory() {
     let _serial = serial();
     // Training walks back along the transitions; the collision test remembers the
     // frames it saw. Fed the first episode's frames in order, a memory must build every
-    // input the cache builds.
+    // input the cache builds, of whole rows and of some of their parts alike.
     let f = fixture();
     let p = prepared(f, true);
     let set = &p.set;
@@ -183,24 +184,43 @@ fn stacked_inputs_are_the_same_from_the_cache_and_from_a_live_memory() {
         frames: 3,
         stride: 2,
     };
-    let d = set.feature_dim;
-    let mut memory = Memory::new(history);
-    let (mut row, mut cached) = (vec![0f32; d], vec![0f32; history.dim(d)]);
-    let mut checked = 0;
-    for t in set.transitions.iter().filter(|t| t.episode == 0) {
-        set.read_row(t.obs, &mut row).expect("row");
-        set.read_input(t.obs, history, &mut cached).expect("input");
-        let mut live = Vec::new();
-        memory.input(&row, &mut live);
-        assert_eq!(live, cached, "frame {checked} of the first episode");
-        checked += 1;
+    let layout = p.layout();
+    for inputs in [Inputs::ALL, Inputs::of(&[Part::Speed, Part::Grid])] {
+        let columns = p.columns(&inputs).expect("columns");
+        let d = columns.width();
+        assert_eq!(
+            d,
+            if inputs.is_all() {
+                set.feature_dim
+            } else {
+                layout.grid + 1
+            }
+        );
+        let mut memory = Memory::new(history);
+        let mut row = vec![0f32; set.feature_dim];
+        let mut cached = vec![0f32; history.dim(d)];
+        let mut checked = 0;
+        for t in set.transitions.iter().filter(|t| t.episode == 0) {
+            set.read_row(t.obs, &mut row).expect("row");
+            set.read_input(t.obs, history, &columns, &mut cached)
+                .expect("input");
+            let mut picked = Vec::new();
+            columns.pick_into(&row, &mut picked);
+            // The whole row, or the grid and the speed that follows it.
+            let start = if inputs.is_all() { 0 } else { layout.code };
+            assert_eq!(picked[..], row[start..start + d]);
+            let mut live = Vec::new();
+            memory.input(&picked, &mut live);
+            assert_eq!(live, cached, "frame {checked} of the first episode");
+            checked += 1;
+        }
+        assert!(checked > 20, "{checked} frames");
+        // Past the first frames the stacked rows are earlier frames', not copies.
+        let last = set.transitions.iter().rfind(|t| t.episode == 0).expect("t");
+        set.read_input(last.obs, history, &columns, &mut cached)
+            .expect("input");
+        assert_ne!(cached[..d], cached[d..2 * d]);
     }
-    assert!(checked > 20, "{checked} frames");
-    // Past the first frames the stacked rows are earlier frames', not copies.
-    let last = set.transitions.iter().rfind(|t| t.episode == 0).expect("t");
-    set.read_input(last.obs, history, &mut cached)
-        .expect("input");
-    assert_ne!(cached[..d], cached[d..2 * d]);
 }
 
 #[test]
@@ -573,6 +593,7 @@ fn the_table_runs_every_cell_once_and_picks_up_where_it_stopped() {
         accept_by_sim: 0,
         trust: 1.0,
         alpha: 2.5,
+        inputs: harl_train::inputs::Inputs::ALL,
     };
     let mut stages = Vec::new();
     let mut ticks = 0u64;
@@ -892,6 +913,118 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
 }
 
 #[test]
+fn a_policy_reads_the_parts_of_the_row_it_was_fitted_on_and_no_others() {
+    let _serial = serial();
+    // `--inputs speed,grid`: the policy's config keeps the choice, its input is those
+    // columns, and in the collision test a frame whose code differs (another image,
+    // the same map and speed) gets the very same action, while one with another map
+    // (the gain grid) or speed does not.
+    let f = fixture();
+    let p = prepared(f, true);
+    let out = f.dir.join("bc-speed-grid");
+    let _ = std::fs::remove_dir_all(&out);
+    let inputs = Inputs::of(&[Part::Speed, Part::Grid]);
+    fit::fit(
+        &FitOptions {
+            inputs: inputs.clone(),
+            ..options(AlgoKind::Bc, 300, out.clone())
+        },
+        &p,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect("fit");
+    let text = std::fs::read_to_string(out.join("config.toml")).expect("config");
+    assert!(text.contains(r#"inputs = ["grid", "speed"]"#), "{text}");
+    let harl = harl::Config::default();
+    let policy = Policy::load(&out, harl.clone()).expect("policy");
+    assert_eq!(policy.config.feature_dim, p.layout().grid + 1);
+    assert_eq!(policy.config.inputs, inputs);
+    let whole = f.dir.join("bc-whole-row");
+    let _ = std::fs::remove_dir_all(&whole);
+    fit::fit(&options(AlgoKind::Bc, 300, whole.clone()), &p, &mut |_| {
+        ControlFlow::Continue(())
+    })
+    .expect("fit");
+    let whole = Policy::load(&whole, harl.clone()).expect("policy");
+    // A frame of the scripted pedestrian's episode, 3 s in.
+    let (mut sim, mut obs) = Sim::start(
+        ScenarioOptions {
+            traffic: Traffic::Low,
+            occlusion: Occlusion::Partial,
+        },
+        SEED + 1000,
+        0,
+    );
+    for _ in 0..30 {
+        obs = sim.step(0.3);
+    }
+    let grey = Grey {
+        width: 224,
+        height: 224,
+        data: obs.image.clone(),
+    };
+    let image = normalised_input(&grey, 224, &harl.model);
+    let dark: Vec<f32> = image.iter().map(|x| x * 0.5 - 0.7).collect();
+    let road: Vec<u8> = vec![harl.classes.road_surface[0]; obs.semantic.len()];
+    let act = |policy: &Policy, image: &[f32], map: &[u8], speed_mps: f64| {
+        let frame = Frame {
+            image,
+            map,
+            speed_mps,
+            risk: &[],
+        };
+        policy
+            .act(&[frame], &mut [&mut policy.memory()])
+            .expect("act")[0]
+    };
+    let v = obs.ego.speed;
+    let seen = act(&policy, &image, &obs.semantic, v);
+    assert_eq!(
+        act(&policy, &dark, &obs.semantic, v),
+        seen,
+        "the code is not read"
+    );
+    assert_ne!(act(&policy, &image, &road, v), seen, "the grid is read");
+    assert_ne!(
+        act(&policy, &image, &obs.semantic, v + 3.0),
+        seen,
+        "the speed is read"
+    );
+    assert_ne!(
+        act(&whole, &dark, &obs.semantic, v),
+        act(&whole, &image, &obs.semantic, v),
+        "a policy of the whole row reads the code"
+    );
+    // Off-policy evaluation feeds it the same columns from the cache.
+    let estimate = ope::fqe(
+        &policy,
+        &p.set,
+        &OpeOptions {
+            steps: 200,
+            ..OpeOptions::default()
+        },
+        &mut |_| {},
+    )
+    .expect("ope");
+    assert!(estimate.estimate.is_finite(), "{estimate:?}");
+    // Risk floats the rows do not carry are refused, before anything is written.
+    let refused = f.dir.join("bc-risk-without-rows");
+    let _ = std::fs::remove_dir_all(&refused);
+    let err = fit::fit(
+        &FitOptions {
+            inputs: Inputs::of(&[Part::Risk]),
+            ..options(AlgoKind::Bc, 10, refused.clone())
+        },
+        &p,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .expect_err("risk inputs without risk rows");
+    assert!(matches!(err, FitError::Usage(_)), "{err}");
+    assert!(err.to_string().contains("--risk-features"), "{err}");
+    assert!(!refused.exists());
+}
+
+#[test]
 fn cql_td3bc_and_bppo_policies_brake_for_a_pedestrian_on_the_road() {
     let _serial = serial();
     let f = fixture();
@@ -1043,8 +1176,13 @@ fn bad_input_gets_one_line_and_the_documented_status() {
     };
     // A flag's value out of its range: exit 2, one line naming the flag, nothing
     // written. A UDS share outside [0, 1], an IQL expectile outside (0, 1), a TD3+BC
-    // weight that is no number at least 0.
-    for (flag, value) in [("--uds", "1.5"), ("--expectile", "1.5"), ("--alpha", "inf")] {
+    // weight that is no number at least 0, risk inputs picked from rows that carry none.
+    for (flag, value) in [
+        ("--uds", "1.5"),
+        ("--expectile", "1.5"),
+        ("--alpha", "inf"),
+        ("--inputs", "speed,risk"),
+    ] {
         let (code, err) = iql_with(flag, value);
         assert_eq!(code, 2, "{flag} {value}: {err}");
         assert!(

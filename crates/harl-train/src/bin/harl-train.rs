@@ -12,6 +12,7 @@ use harl_train::eval::{self, Policy, Report, Setting};
 use harl_train::features::{self, Featurizer};
 use harl_train::fit::{self, FitOptions, Prepared};
 use harl_train::history::History;
+use harl_train::inputs::{Inputs, Part};
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
 use harl_train::risk::RiskInputs;
@@ -222,6 +223,11 @@ enum Command {
         /// authors' 2.5; higher follows the critic more, 0 is behaviour cloning).
         #[arg(long, default_value_t = FitOptions::default().alpha)]
         alpha: f64,
+        /// The parts of each row the policy reads, comma-separated: code (the
+        /// encoder's), grid (the attention's gain grid), speed, risk (the tracker's
+        /// floats, with --risk-features). Default: all of them. Beyond the paper.
+        #[arg(long, value_name = "PARTS", value_delimiter = ',', value_parser = Part::parse)]
+        inputs: Vec<Part>,
     },
     /// The collision test: the policy drives the simulator.
     Eval {
@@ -326,6 +332,9 @@ enum Command {
         /// TD3+BC cells: the weight of the critic's term, as for `fit`.
         #[arg(long, default_value_t = FitOptions::default().alpha)]
         alpha: f64,
+        /// The parts of each row every run reads, as for `fit`.
+        #[arg(long, value_name = "PARTS", value_delimiter = ',', value_parser = Part::parse)]
+        inputs: Vec<Part>,
         /// Every run reads harl's risk tracker too (as for `fit`).
         #[arg(long, value_name = "paper|motion|FILE", value_parser = RiskInputs::parse)]
         risk_features: Option<RiskInputs>,
@@ -887,7 +896,9 @@ fn main() {
             expectile,
             temperature,
             alpha,
+            inputs,
         } => {
+            let inputs = Inputs::of(&inputs);
             let options = FitOptions {
                 algo: match algo {
                     Algo::Iql => AlgoKind::Iql,
@@ -917,6 +928,7 @@ fn main() {
                 expectile,
                 temperature,
                 alpha,
+                inputs,
             };
             fit_cmd(
                 &data,
@@ -940,10 +952,12 @@ fn main() {
             accept_by_sim,
             trust,
             alpha,
+            inputs,
             risk_features,
             cache,
             gap_s,
         } => {
+            let inputs = Inputs::of(&inputs);
             let options = harl_train::table::TableOptions {
                 out,
                 steps,
@@ -955,6 +969,7 @@ fn main() {
                 accept_by_sim: accept_by_sim.unwrap_or(0),
                 trust,
                 alpha,
+                inputs,
             };
             table_cmd(&data, encoder, &options, risk_features, cache, gap_s)
         }
