@@ -417,20 +417,13 @@ impl FeatureSet {
         out: &mut [f32],
     ) -> Result<(), CacheError> {
         let d = columns.width();
-        let mut whole = vec![
-            0f32;
-            if d == self.feature_dim {
-                0
-            } else {
-                self.feature_dim
-            }
-        ];
-        let mut read = |at: u64, out: &mut [f32]| {
-            if whole.is_empty() {
-                self.read_row(at, out)
-            } else {
-                self.read_row(at, &mut whole)?;
-                columns.pick(&whole, out);
+        // Picked columns go through a whole row; a whole row is read in place.
+        let mut whole = (d != self.feature_dim).then(|| vec![0f32; self.feature_dim]);
+        let mut read = |at: u64, out: &mut [f32]| match &mut whole {
+            None => self.read_row(at, out),
+            Some(whole) => {
+                self.read_row(at, whole)?;
+                columns.pick(whole, out);
                 Ok(())
             }
         };

@@ -197,14 +197,13 @@ impl Policy {
         let d = self.config.feature_dim;
         let rows = self.featurizer.rows(frames)?;
         let mut inputs = Vec::with_capacity(frames.len() * d);
-        let mut picked = Vec::with_capacity(self.columns.width());
+        let mut picked = vec![0f32; self.columns.width()];
         for (row, memory) in rows
             .chunks_exact(self.featurizer.dim())
             .zip(memories.iter_mut())
         {
             let at = inputs.len();
-            picked.clear();
-            self.columns.pick_into(row, &mut picked);
+            self.columns.pick(row, &mut picked);
             memory.input(&picked, &mut inputs);
             self.config.normalisation.apply(&mut inputs[at..]);
         }

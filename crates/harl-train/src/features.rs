@@ -110,7 +110,7 @@ impl Featurizer {
 
     /// The row's tail after the speed: the frame's risk floats, checked.
     fn push_risk(&self, f: &Frame<'_>, out: &mut Vec<f32>) -> Result<(), String> {
-        let want = self.risk_dim();
+        let want = self.layout().risk;
         if f.risk.len() != want {
             return Err(format!(
                 "expected {want} risk inputs for a frame, found {}",
@@ -129,16 +129,7 @@ impl Featurizer {
 
     /// Floats of each part of a row ([`crate::inputs`]).
     pub fn layout(&self) -> RowLayout {
-        RowLayout {
-            code: self.config.feature_code_dim(),
-            grid: self.config.gain_dim(),
-            risk: self.risk_dim(),
-        }
-    }
-
-    /// Floats of the risk inputs in a row.
-    fn risk_dim(&self) -> usize {
-        if self.risk.is_some() { risk::DIM } else { 0 }
+        RowLayout::of(&self.config, self.risk.is_some())
     }
 
     /// The gain of each cube cell of a frame: the attention's, or ones for the plain

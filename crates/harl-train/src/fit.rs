@@ -598,15 +598,7 @@ pub struct Prepared {
 impl Prepared {
     /// Floats of each part of the rows.
     pub fn layout(&self) -> RowLayout {
-        RowLayout {
-            code: self.encoder.0.feature_code_dim(),
-            grid: self.encoder.0.gain_dim(),
-            risk: if self.risk.is_some() {
-                crate::risk::DIM
-            } else {
-                0
-            },
-        }
+        RowLayout::of(&self.encoder.0, self.risk.is_some())
     }
 
     /// The columns a policy reading `inputs` picks from the rows; refused when a part

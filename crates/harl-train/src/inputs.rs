@@ -62,6 +62,15 @@ pub struct RowLayout {
 }
 
 impl RowLayout {
+    /// The rows of an encoder of `config`, with the risk tracker's floats or without.
+    pub fn of(config: &crate::encoder::EncoderConfig, risk: bool) -> Self {
+        Self {
+            code: config.feature_code_dim(),
+            grid: config.gain_dim(),
+            risk: if risk { crate::risk::DIM } else { 0 },
+        }
+    }
+
     /// Floats of a whole row.
     pub fn width(&self) -> usize {
         self.code + self.grid + 1 + self.risk
@@ -137,14 +146,6 @@ impl Inputs {
             row: layout.width(),
         })
     }
-
-    /// The flag's value: the parts' names joined by commas, or "all".
-    pub fn describe(&self) -> String {
-        match &self.0 {
-            None => "all".into(),
-            Some(parts) => parts.iter().map(|p| p.name()).collect::<Vec<_>>().join(","),
-        }
-    }
 }
 
 /// Columns picked out of rows of a given width.
@@ -173,16 +174,10 @@ impl Columns {
         self.ranges.iter().map(ExactSizeIterator::len).sum()
     }
 
-    /// Appends the picked columns of `row` (`self.row()` floats) to `out`.
-    pub fn pick_into(&self, row: &[f32], out: &mut Vec<f32>) {
-        debug_assert_eq!(row.len(), self.row);
-        for r in &self.ranges {
-            out.extend_from_slice(&row[r.clone()]);
-        }
-    }
-
-    /// Writes the picked columns of `row` into `out` (`self.width()` floats).
+    /// Writes the picked columns of `row` (`self.row()` floats) into `out`
+    /// (`self.width()` floats).
     pub fn pick(&self, row: &[f32], out: &mut [f32]) {
+        debug_assert_eq!(row.len(), self.row);
         let mut at = 0;
         for r in &self.ranges {
             let n = r.len();
@@ -210,12 +205,8 @@ mod tests {
     fn the_parts_pick_their_own_columns_in_row_order() {
         let pick = |parts: &[Part]| {
             let c = Inputs::of(parts).columns(&LAYOUT).unwrap();
-            let mut out = Vec::new();
-            c.pick_into(&row(), &mut out);
-            assert_eq!(out.len(), c.width());
-            let mut fixed = vec![0.0; c.width()];
-            c.pick(&row(), &mut fixed);
-            assert_eq!(fixed, out);
+            let mut out = vec![0.0; c.width()];
+            c.pick(&row(), &mut out);
             out
         };
         assert_eq!(pick(&[Part::Speed, Part::Risk]), [7.0, 8.0, 9.0]);
@@ -253,7 +244,7 @@ mod tests {
         .unwrap();
         assert_eq!(text.trim(), r#"inputs = ["speed", "risk"]"#);
         let back: C = toml::from_str(&text).unwrap();
-        assert_eq!(back.inputs.describe(), "speed,risk");
+        assert_eq!(back.inputs, Inputs::of(&[Part::Speed, Part::Risk]));
         let old: C = toml::from_str("").unwrap();
         assert!(old.inputs.is_all());
         assert_eq!(toml::to_string(&old).unwrap(), "");

@@ -411,8 +411,8 @@ mod tests {
         assert_eq!(td3bc.alpha, 5.0);
         let iql = options.fit_options(AlgoKind::Iql, Labels::Gen, false);
         assert_eq!(
-            iql.inputs.describe(),
-            "speed",
+            iql.inputs,
+            Inputs::of(&[crate::inputs::Part::Speed]),
             "every cell reads the same parts"
         );
         assert_eq!(

@@ -204,8 +204,8 @@ fn stacked_inputs_are_the_same_from_the_cache_and_from_a_live_memory() {
             set.read_row(t.obs, &mut row).expect("row");
             set.read_input(t.obs, history, &columns, &mut cached)
                 .expect("input");
-            let mut picked = Vec::new();
-            columns.pick_into(&row, &mut picked);
+            let mut picked = vec![0f32; d];
+            columns.pick(&row, &mut picked);
             // The whole row, or the grid and the speed that follows it.
             let start = if inputs.is_all() { 0 } else { layout.code };
             assert_eq!(picked[..], row[start..start + d]);
