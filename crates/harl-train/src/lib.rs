@@ -12,6 +12,7 @@
 pub mod algo;
 pub mod attention;
 pub mod cache;
+pub mod conv;
 pub mod dataset;
 pub mod encoder;
 pub mod eval;

@@ -21,6 +21,7 @@
 //! still not found after 600 steps, README "Segmentation"). The decoder's convolutions
 //! carry batch norm (folded away on export, [`super::export`]).
 
+use crate::conv;
 use burn::module::{Module, ModuleMapper, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -123,7 +124,7 @@ impl ConvBn {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(self.conv.forward(x))
+        self.bn.forward(conv::forward(&self.conv, x))
     }
 }
 
@@ -264,7 +265,7 @@ impl Unet {
             y = relu(up.c1.forward(y));
             y = relu(up.c2.forward(y));
         }
-        self.head.forward(y)
+        conv::forward(&self.head, y)
     }
 }
 
