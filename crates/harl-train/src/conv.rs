@@ -264,14 +264,16 @@ fn forward_f32(g: &Geometry, x: &[f32], w: &[f32]) -> Vec<f32> {
             matmul(g.o, lb, k, &mut yi[r0 * g.ow..], l, false, weights, b);
         }
     };
-    let pairs = y.chunks_mut(g.o * l).zip(x.chunks(g.c * g.plane()));
+    let chw = g.c * g.plane();
     if images {
         y.par_chunks_mut(g.o * l)
-            .zip(x.par_chunks(g.c * g.plane()))
+            .zip(x.par_chunks(chw))
             .for_each_init(|| scratch(g), one);
     } else {
         let mut col = scratch(g);
-        pairs.for_each(|p| one(&mut col, p));
+        for p in y.chunks_mut(g.o * l).zip(x.chunks(chw)) {
+            one(&mut col, p);
+        }
     }
     y
 }
@@ -361,8 +363,8 @@ fn backward_f32(
             }
         };
     let fresh = || (vec![0.0f32; if want_w { g.o * k } else { 0 }], scratch(g));
-    let xs = x.par_chunks(chw).zip(dy.par_chunks(g.o * l));
     let dw = if images {
+        let xs = x.par_chunks(chw).zip(dy.par_chunks(g.o * l));
         match dx.as_mut() {
             Some(dx) => xs
                 .zip(dx.par_chunks_mut(chw))
