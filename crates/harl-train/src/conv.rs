@@ -13,8 +13,8 @@
 //! - weight gradient: `dW += dy * col^T`, the patches built again band by band.
 //!
 //! Images run in parallel on rayon's pool (each thread with its own scratch and weight
-//! gradient, summed at the end); a single image gives its matrix products the pool
-//! instead. A 1x1 stride-1 convolution multiplies the planes as they are. Anything else
+//! gradient, summed at the end); a single image runs on the calling thread. A 1x1
+//! stride-1 convolution multiplies the planes as they are. Anything else
 //! (another backend or dtype, groups, dilation, uneven padding) goes to burn's own
 //! `conv2d`, as does every convolution when `HARL_TRAIN_CONV=burn` is set (for
 //! comparing the two in one run).
