@@ -1,5 +1,8 @@
-//! 2-D convolution for the trainer's networks on burn's CPU backend: the forward pass and
+//! 2-D convolution for the UNet's training on burn's CPU backend: the forward pass and
 //! both backward passes as one autodiff operation over row-wise im2col and matrix products.
+//! (The frame encoder, `crate::encoder`, still trains on burn's own: its fixture tests'
+//! BPPO probe turned out sensitive to the last bits of the encoder's weights; see the
+//! README's "Training speed".)
 //!
 //! burn's own CPU convolution (burn-flex 0.22) converts every input to channels-last on
 //! one thread, gathers its patches one float at a time, and works out the weight

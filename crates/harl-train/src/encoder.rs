@@ -32,7 +32,6 @@
 
 use std::path::Path;
 
-use crate::conv;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -169,8 +168,8 @@ impl Block {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = relu(self.bn1.forward(conv::forward(&self.conv1, x.clone())));
-        relu(self.bn2.forward(conv::forward(&self.conv2, h)) + x)
+        let h = relu(self.bn1.forward(self.conv1.forward(x.clone())));
+        relu(self.bn2.forward(self.conv2.forward(h)) + x)
     }
 }
 
@@ -238,7 +237,7 @@ impl AutoEncoder {
 
     /// Z_c: [B, 1, S, S] -> [B, W, S/4, S/4].
     pub fn cube(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = relu(self.stem_bn.forward(conv::forward(&self.stem, x)));
+        let h = relu(self.stem_bn.forward(self.stem.forward(x)));
         let mut h = max_pool2d(
             h,
             MaxPoolOptions::new([3, 3])
@@ -255,10 +254,7 @@ impl AutoEncoder {
     pub fn code(&self, cube: Tensor<4>, grid: usize) -> Tensor<4> {
         let [_, _, side, _] = cube.dims();
         let k = side / grid;
-        max_pool2d(
-            conv::forward(&self.reduce, cube),
-            MaxPoolOptions::new([k, k]),
-        )
+        max_pool2d(self.reduce.forward(cube), MaxPoolOptions::new([k, k]))
     }
 
     /// The frame rebuilt from the code: [B, C, G, G] -> [B, 1, S, S].
@@ -271,7 +267,7 @@ impl AutoEncoder {
                 h,
                 InterpolateOptions::new(InterpolateMode::Bilinear).with_output_size([size, size]),
             );
-            h = conv::forward(c, h);
+            h = c.forward(h);
             if i < last {
                 h = relu(h);
             }
