@@ -421,11 +421,15 @@ fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, Shape::new(shape)))
 }
 
+/// The tensor's floats in row-major order (a view of a larger buffer, as a slice of the
+/// batch is, starts at its own offset).
 fn floats(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
-    if t.is_contiguous() {
-        std::borrow::Cow::Borrowed(t.storage::<f32>())
-    } else {
-        std::borrow::Cow::Owned(t.to_contiguous().storage::<f32>().to_vec())
+    match t.as_slice::<f32>() {
+        Some(s) => std::borrow::Cow::Borrowed(s),
+        None => {
+            let c = t.to_contiguous();
+            std::borrow::Cow::Owned(c.as_slice::<f32>().expect("contiguous floats").to_vec())
+        }
     }
 }
 
@@ -626,6 +630,26 @@ mod tests {
             let dw_ref = conv.weight.val().grad(&g_ref).expect("weight gradient");
             close(dw, dw_ref, &format!("{what}: weight gradient"));
         }
+    }
+
+    /// Inputs that are views of larger tensors (a slice of the batch starts at an
+    /// offset, a transposed one is strided) give burn's values too.
+    #[test]
+    fn views_of_larger_tensors_read_their_own_elements() {
+        let device = Device::flex();
+        let mut rng = Rng::new(9);
+        let conv = Conv2dConfig::new([3, 4], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .init(&device);
+        let big = random(&mut rng, [5, 3, 9, 9], &device);
+        let slice = big.clone().slice([2..4]);
+        close(forward(&conv, slice.clone()), conv.forward(slice), "slice");
+        let swapped = big.swap_dims(2, 3);
+        close(
+            forward(&conv, swapped.clone()),
+            conv.forward(swapped),
+            "transposed",
+        );
     }
 
     /// Without autodiff the same kernels run, and give burn's values.
