@@ -642,7 +642,7 @@ mod tests {
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .init(&device);
         let big = random(&mut rng, [5, 3, 9, 9], &device);
-        let slice = big.clone().slice([2..4]);
+        let slice = big.clone().slice([2..4, 0..3, 0..9, 0..9]);
         close(forward(&conv, slice.clone()), conv.forward(slice), "slice");
         let swapped = big.swap_dims(2, 3);
         close(
