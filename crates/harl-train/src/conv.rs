@@ -144,6 +144,9 @@ fn im2col(g: &Geometry, xi: &[f32], r0: usize, r1: usize, col: &mut [f32]) {
                     let src = &plane[iy * g.w..(iy + 1) * g.w];
                     dst[..lo].fill(0.0);
                     dst[hi..].fill(0.0);
+                    if lo == hi {
+                        continue;
+                    }
                     let first = lo * g.sw + kx - g.pw;
                     if g.sw == 1 {
                         dst[lo..hi].copy_from_slice(&src[first..first + hi - lo]);
@@ -171,7 +174,9 @@ fn col2im(g: &Geometry, col: &[f32], r0: usize, r1: usize, dxi: &mut [f32]) {
                 let row = rows.next().expect("K rows");
                 let (lo, hi) = g.columns(kx);
                 for (oy, src) in (r0..r1).zip(row.chunks_exact(g.ow)) {
-                    let Some(iy) = g.row(oy, ky) else { continue };
+                    let (Some(iy), true) = (g.row(oy, ky), lo < hi) else {
+                        continue;
+                    };
                     let dst = &mut plane[iy * g.w..(iy + 1) * g.w];
                     let first = lo * g.sw + kx - g.pw;
                     if g.sw == 1 {
@@ -595,6 +600,8 @@ mod tests {
             (2, 6, 7, 7, 4, 1, 1, false),
             (3, 6, 8, 9, 4, 1, 2, false),
             (2, 2, 4, 5, 3, 3, 1, true),
+            // A kernel wider than the input: taps with no output column inside.
+            (1, 2, 2, 2, 3, 7, 2, false),
         ];
         for (n, c, h, w, o, k, stride, bias) in cases {
             let what = format!("n {n} c {c} {h}x{w} o {o} k {k} stride {stride}");
