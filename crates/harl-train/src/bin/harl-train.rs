@@ -16,7 +16,7 @@ use harl_train::inputs::{Inputs, Part};
 use harl_train::ope::{self, OpeOptions};
 use harl_train::pretrain::{self, PretrainOptions};
 use harl_train::risk::RiskInputs;
-use harl_train::segment::augment::Augment;
+use harl_train::segment::augment::{Augment, FocusOn};
 use harl_train::segment::train::{self as segment, Progress, SegmentOptions};
 
 #[derive(Parser)]
@@ -81,6 +81,10 @@ enum Command {
         /// Share of the crops centred on a pedestrian pixel when the frame has one.
         #[arg(long, default_value_t = SegmentOptions::default().focus)]
         focus: f64,
+        /// How a focused crop's pedestrian pixel is drawn: `pixels` (every pedestrian
+        /// pixel alike) or `pedestrians` (every pedestrian alike, then one of its pixels).
+        #[arg(long, default_value = SegmentOptions::default().focus_on.name())]
+        focus_on: FocusOn,
         /// Share of episodes held out for validation.
         #[arg(long, default_value_t = SegmentOptions::default().heldout)]
         heldout: f64,
@@ -811,6 +815,7 @@ fn main() {
             no_augment,
             crop,
             focus,
+            focus_on,
             heldout,
             val_frames,
             val_every,
@@ -836,6 +841,7 @@ fn main() {
                 },
                 crop,
                 focus,
+                focus_on,
                 heldout,
                 val_frames,
                 val_every,

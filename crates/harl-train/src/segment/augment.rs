@@ -10,7 +10,11 @@
 //! crops: objects keep their size in pixels while a step costs a fraction of a whole
 //! frame's. `focus` of the crops are centred (give or take a quarter of the crop) on a
 //! pixel of the focus classes (the pedestrians) when the map has one, so that a rare
-//! class is seen in far more samples than its share of the frames.
+//! class is seen in far more samples than its share of the frames. [`FocusOn`] says how
+//! that pixel is drawn: from all the class's pixels (a near pedestrian of 300 pixels is
+//! then drawn 20 times as often as a far one of 15), or from a pedestrian drawn first,
+//! each 8-connected component alike (far pedestrians, which decide whether a frame is
+//! unsafe as often as near ones, get as many crops).
 
 use harl::sim::rng::Rng;
 
@@ -35,6 +39,41 @@ impl Default for Augment {
     }
 }
 
+/// How a focused crop's centre is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FocusOn {
+    /// Any pixel of the focus classes, each alike.
+    #[default]
+    Pixels,
+    /// A pixel of an 8-connected component of the focus classes, each component alike.
+    Pedestrians,
+}
+
+impl FocusOn {
+    /// Its name on the command line and in the model's metadata.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pixels => "pixels",
+            Self::Pedestrians => "pedestrians",
+        }
+    }
+}
+
+impl std::str::FromStr for FocusOn {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "pixels" => Ok(Self::Pixels),
+            "pedestrians" => Ok(Self::Pedestrians),
+            other => Err(format!(
+                "expected `pixels` or `pedestrians`, found `{other}`"
+            )),
+        }
+    }
+}
+
 /// The square of a frame a sample is cut from: its top-left corner and its side.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Window {
@@ -53,14 +92,14 @@ impl Window {
     }
 
     /// A `crop`-pixel window of a `side`-pixel frame: with probability `focus` centred
-    /// near a pixel of `classes` in `map` (when there is one), anywhere otherwise. The
-    /// whole frame, drawing nothing, when `crop >= side`.
+    /// near a pixel of `classes` in `map` (when there is one; drawn as `on` says),
+    /// anywhere otherwise. The whole frame, drawing nothing, when `crop >= side`.
     pub fn draw(
         rng: &mut Rng,
         map: &[u8],
         side: usize,
         crop: usize,
-        focus: f64,
+        (focus, on): (f64, FocusOn),
         classes: &[u8],
     ) -> Self {
         if crop >= side {
@@ -80,13 +119,17 @@ impl Window {
                 side: crop,
             };
         }
-        let k = rng.below(hits);
-        let at = map
-            .iter()
-            .enumerate()
-            .filter(|(_, m)| classes.contains(m))
-            .nth(k)
-            .map_or(0, |(i, _)| i);
+        let at = match on {
+            FocusOn::Pixels => {
+                let k = rng.below(hits);
+                map.iter()
+                    .enumerate()
+                    .filter(|(_, m)| classes.contains(m))
+                    .nth(k)
+                    .map_or(0, |(i, _)| i)
+            }
+            FocusOn::Pedestrians => component_pixel(rng, map, side, classes),
+        };
         let quarter = crop / 4;
         let mut corner = |centre: usize| {
             let jitter = rng.below(2 * quarter + 1) as i64 - quarter as i64;
@@ -96,6 +139,35 @@ impl Window {
         let y0 = corner(at / side);
         Self { x0, y0, side: crop }
     }
+}
+
+/// A pixel of `classes` in `map`: one of its 8-connected components drawn alike, then
+/// one of that component's pixels. The map must hold at least one such pixel.
+fn component_pixel(rng: &mut Rng, map: &[u8], side: usize, classes: &[u8]) -> usize {
+    let member = |c: u8| classes.contains(&c);
+    let class_map = harl::map::ClassMap {
+        size: side,
+        data: harl::bytes::SharedBytes::from_vec(map.to_vec()),
+    };
+    let (mut seen, mut stack) = (vec![0u32; map.len()], Vec::new());
+    // Each component's first pixel (in row order) and size.
+    let mut components = Vec::new();
+    for (i, &c) in map.iter().enumerate() {
+        if seen[i] == 0 && member(c) {
+            let mark = components.len() as u32 + 1;
+            let grown =
+                harl::risk::blobs::component(&class_map, i, member, &mut seen, mark, &mut stack);
+            components.push((i, grown.pixels as usize, mark));
+        }
+    }
+    let (first, pixels, mark) = components[rng.below(components.len())];
+    let k = rng.below(pixels);
+    seen.iter()
+        .enumerate()
+        .skip(first)
+        .filter(|(_, m)| **m == mark)
+        .nth(k)
+        .map_or(first, |(i, _)| i)
 }
 
 impl Augment {
@@ -243,7 +315,7 @@ mod tests {
         let (mut near, drawn) = (0, 200);
         for seed in 0..drawn {
             let mut rng = Rng::new(seed);
-            let w = Window::draw(&mut rng, &map, side, 32, 1.0, &[12]);
+            let w = Window::draw(&mut rng, &map, side, 32, (1.0, FocusOn::Pixels), &[12]);
             assert_eq!(w.side, 32);
             assert!(w.x0 + 32 <= side && w.y0 + 32 <= side);
             // Centred within a quarter crop of the pixel: always inside the window.
@@ -265,11 +337,73 @@ mod tests {
         }
         // Without focus the pixel is in a random window's square far less often.
         for seed in 0..drawn {
-            let w = Window::draw(&mut Rng::new(seed), &map, side, 32, 0.0, &[12]);
+            let w = Window::draw(
+                &mut Rng::new(seed),
+                &map,
+                side,
+                32,
+                (0.0, FocusOn::Pixels),
+                &[12],
+            );
             near += usize::from((w.x0..w.x0 + 32).contains(&58) && (w.y0..w.y0 + 32).contains(&60));
         }
         assert!(near < drawn as usize / 2, "{near} of {drawn}");
-        let w = Window::draw(&mut Rng::new(0), &map, side, 64, 1.0, &[12]);
+        let w = Window::draw(
+            &mut Rng::new(0),
+            &map,
+            side,
+            64,
+            (1.0, FocusOn::Pixels),
+            &[12],
+        );
         assert_eq!(w, Window::whole(side));
+    }
+
+    #[test]
+    fn focus_on_pedestrians_draws_each_pedestrian_alike() {
+        let side = 64;
+        let mut map = vec![0u8; side * side];
+        // A near pedestrian of 20x10 = 200 pixels at the top left, a far one of 2x2 = 4
+        // pixels at the bottom right; the windows (16 pixels) cannot hold both.
+        for y in 2..22 {
+            for x in 2..12 {
+                map[y * side + x] = 12;
+            }
+        }
+        for y in 58..60 {
+            for x in 58..60 {
+                map[y * side + x] = 12;
+            }
+        }
+        let holds_far =
+            |w: Window| (w.x0..w.x0 + w.side).contains(&58) && (w.y0..w.y0 + w.side).contains(&58);
+        let count = |on| {
+            (0..400)
+                .filter(|&seed| {
+                    holds_far(Window::draw(
+                        &mut Rng::new(seed),
+                        &map,
+                        side,
+                        16,
+                        (1.0, on),
+                        &[12],
+                    ))
+                })
+                .count()
+        };
+        let (by_pixel, by_pedestrian) = (count(FocusOn::Pixels), count(FocusOn::Pedestrians));
+        // By pixel the far pedestrian is drawn 4 times in 204; by pedestrian half the time.
+        assert!(by_pixel < 30, "{by_pixel} of 400");
+        assert!(
+            (150..=250).contains(&by_pedestrian),
+            "{by_pedestrian} of 400"
+        );
+        assert_eq!("pedestrians".parse::<FocusOn>(), Ok(FocusOn::Pedestrians));
+        assert!(
+            "people"
+                .parse::<FocusOn>()
+                .unwrap_err()
+                .contains("`people`")
+        );
     }
 }

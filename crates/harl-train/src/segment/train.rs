@@ -26,7 +26,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use harl::Config;
 use harl::sim::rng::Rng;
 
-use super::augment::{Augment, Window};
+use super::augment::{Augment, FocusOn, Window};
 use super::frames::{FrameCounts, FrameReader, Sample};
 use super::loss::{Confusion, host_loss};
 use super::unet::{Unet, UnetConfig};
@@ -63,6 +63,8 @@ pub struct SegmentOptions {
     pub crop: Option<usize>,
     /// Share of the crops centred on a pedestrian pixel (when the frame has one).
     pub focus: f64,
+    /// How that pixel is drawn.
+    pub focus_on: FocusOn,
     /// Share of episodes held out for validation.
     pub heldout: f64,
     /// Most validation frames.
@@ -94,6 +96,7 @@ impl Default for SegmentOptions {
             augment: Augment::default(),
             crop: None,
             focus: 0.0,
+            focus_on: FocusOn::Pixels,
             heldout: 0.1,
             val_frames: 200,
             val_every: 500,
@@ -581,7 +584,14 @@ fn run(
         );
         for _ in 0..options.batch_size {
             let s = feed.pick(&mut rng);
-            let window = Window::draw(&mut rng, &s.map, side, crop, options.focus, focus_classes);
+            let window = Window::draw(
+                &mut rng,
+                &s.map,
+                side,
+                crop,
+                (options.focus, options.focus_on),
+                focus_classes,
+            );
             options.augment.apply(
                 &mut rng,
                 &s.image,
@@ -675,6 +685,10 @@ fn run(
         ("harl.training.seed".to_string(), options.seed.to_string()),
         ("harl.training.crop".to_string(), crop.to_string()),
         ("harl.training.focus".to_string(), options.focus.to_string()),
+        (
+            "harl.training.focus_on".to_string(),
+            options.focus_on.name().to_string(),
+        ),
         (
             "harl.training.data".to_string(),
             logs.iter()
