@@ -165,56 +165,65 @@ fn samples(log: &Path, config: &harl::Config, n: usize) -> Vec<Sample> {
 #[test]
 fn the_exported_model_passes_the_contract_and_gives_burns_logits_in_tract_and_onnxruntime() {
     let f = fixture();
-    let out = f.dir.join("export/unet.onnx");
     let config = harl::Config::default();
-    let o = SegmentOptions {
-        width: 0.0625,
-        steps: 3,
-        batch_size: 2,
-        buffer: 16,
-        refresh: 2,
-        val_frames: 0,
-        checkpoint_every: 3,
-        out: out.clone(),
-        ..SegmentOptions::default()
-    };
-    train::train(std::slice::from_ref(&f.sim), &config, &o, &mut go).expect("train");
-    // burn's network, from the checkpoint the export was made from, in inference mode.
-    let shape = UnetConfig {
-        width: 0.0625,
-        decoder_min: 16,
-        classes: 28,
-        input: 224,
-    };
-    let device = Device::flex();
-    let model = Unet::new(&shape, &device)
-        .try_load_file(out.with_extension("train").join("checkpoint/unet.bpk"))
-        .expect("checkpoint");
     let frames = samples(&f.sim, &config, 2);
     let ort = engine::find_ort_library(None)
         .expect("onnxruntime's shared library (pip install onnxruntime, or set ORT_DYLIB_PATH)");
-    for frame in &frames {
-        let x = Tensor::<4>::from_data(
-            TensorData::new(frame.image.to_vec(), [1, 1, 224, 224]),
-            &device,
-        );
-        let want: Vec<f32> = model.forward(x).into_data().try_to_vec::<f32>().unwrap();
-        for kind in [EngineKind::Tract, EngineKind::Onnxruntime] {
-            let loaded = engine::load(kind, &out, &config, Some(&ort.path))
-                .unwrap_or_else(|e| panic!("{kind:?} loads the model: {e}"));
-            let got = loaded
-                .engine
-                .session()
-                .expect("session")
-                .logits(&frame.image)
-                .expect("run");
-            assert_eq!(got.len(), want.len());
-            let worst = got
-                .iter()
-                .zip(&want)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
-            assert!(worst < 1e-4, "{kind:?}: largest difference {worst}");
+    // The paper's network, and the one whose last block also takes the frame.
+    for input_skip in [false, true] {
+        let out = f.dir.join(format!("export-{input_skip}/unet.onnx"));
+        let o = SegmentOptions {
+            width: 0.0625,
+            input_skip,
+            steps: 3,
+            batch_size: 2,
+            buffer: 16,
+            refresh: 2,
+            val_frames: 0,
+            checkpoint_every: 3,
+            out: out.clone(),
+            ..SegmentOptions::default()
+        };
+        train::train(std::slice::from_ref(&f.sim), &config, &o, &mut go).expect("train");
+        // burn's network, from the checkpoint the export was made from, in inference mode.
+        let shape = UnetConfig {
+            width: 0.0625,
+            decoder_min: 16,
+            input_skip,
+            classes: 28,
+            input: 224,
+        };
+        let device = Device::flex();
+        let model = Unet::new(&shape, &device)
+            .try_load_file(out.with_extension("train").join("checkpoint/unet.bpk"))
+            .expect("checkpoint");
+        assert_eq!(model.takes_frame(), input_skip);
+        for frame in &frames {
+            let x = Tensor::<4>::from_data(
+                TensorData::new(frame.image.to_vec(), [1, 1, 224, 224]),
+                &device,
+            );
+            let want: Vec<f32> = model.forward(x).into_data().try_to_vec::<f32>().unwrap();
+            for kind in [EngineKind::Tract, EngineKind::Onnxruntime] {
+                let loaded = engine::load(kind, &out, &config, Some(&ort.path))
+                    .unwrap_or_else(|e| panic!("{kind:?} loads the model: {e}"));
+                let got = loaded
+                    .engine
+                    .session()
+                    .expect("session")
+                    .logits(&frame.image)
+                    .expect("run");
+                assert_eq!(got.len(), want.len());
+                let worst = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(
+                    worst < 1e-4,
+                    "{kind:?}, input skip {input_skip}: largest difference {worst}"
+                );
+            }
         }
     }
 }

@@ -60,6 +60,9 @@ enum Command {
         /// The fewest channels of a decoder block (0: scaled with --width alone).
         #[arg(long, default_value_t = SegmentOptions::default().decoder_min)]
         decoder_min: usize,
+        /// The last decoder block also takes the input frame (a skip at full resolution).
+        #[arg(long)]
+        input_skip: bool,
         /// Gradient steps.
         #[arg(long, default_value_t = SegmentOptions::default().steps)]
         steps: u64,
@@ -808,6 +811,7 @@ fn main() {
             out,
             width,
             decoder_min,
+            input_skip,
             steps,
             batch_size,
             learning_rate,
@@ -828,6 +832,7 @@ fn main() {
             let options = SegmentOptions {
                 width,
                 decoder_min,
+                input_skip,
                 steps,
                 batch_size,
                 learning_rate,

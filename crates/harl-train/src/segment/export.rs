@@ -38,7 +38,7 @@ pub fn export(model: &Unet, c: &UnetConfig, metadata: Vec<(String, String)>) -> 
     let f5 = features.pop().expect("four stages");
     let mut skips: Vec<Option<String>> = features.into_iter().rev().map(Some).collect();
     skips.push(Some(f1));
-    skips.push(None);
+    skips.push(c.input_skip.then(|| "image".to_string()));
     let mut y = f5;
     for (up, skip) in model.ups.iter().zip(skips) {
         y = g.upsample2(&y);

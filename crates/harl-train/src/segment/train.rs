@@ -42,6 +42,8 @@ pub struct SegmentOptions {
     pub width: f64,
     /// The fewest channels of a decoder block.
     pub decoder_min: usize,
+    /// The last decoder block also takes the input frame.
+    pub input_skip: bool,
     /// Gradient steps.
     pub steps: u64,
     /// Frames per step.
@@ -86,6 +88,7 @@ impl Default for SegmentOptions {
         Self {
             width: UnetConfig::default().width,
             decoder_min: UnetConfig::default().decoder_min,
+            input_skip: false,
             steps: 3000,
             batch_size: 8,
             learning_rate: 1e-3,
@@ -214,6 +217,8 @@ struct State {
     width: f64,
     #[serde(default)]
     decoder_min: usize,
+    #[serde(default)]
+    input_skip: bool,
     seed: u64,
 }
 
@@ -425,6 +430,7 @@ fn run(
     let unet = UnetConfig {
         width: options.width,
         decoder_min: options.decoder_min,
+        input_skip: options.input_skip,
         classes: config.classes.count as usize,
         input: config.model.input_size as usize,
     };
@@ -492,6 +498,7 @@ fn run(
         pending_steps: 0,
         width: options.width,
         decoder_min: options.decoder_min,
+        input_skip: options.input_skip,
         seed: options.seed,
     };
     let metrics_path = dir.join("metrics.jsonl");
@@ -501,16 +508,20 @@ fn run(
             .map_err(|e| FitError::Usage(format!("{}: {e}", ckpt.join("state.json").display())))?;
         if state.width != options.width
             || state.decoder_min != options.decoder_min
+            || state.input_skip != options.input_skip
             || state.seed != options.seed
         {
+            let skip = |on: bool| if on { "an input skip" } else { "no input skip" };
             return Err(FitError::Usage(format!(
-                "--resume: the run in {} has width {}, decoder-min {} and seed {}, not {}, {} and {}",
+                "--resume: the run in {} has width {}, decoder-min {}, {} and seed {}, not {}, {}, {} and {}",
                 dir.display(),
                 state.width,
                 state.decoder_min,
+                skip(state.input_skip),
                 state.seed,
                 options.width,
                 options.decoder_min,
+                skip(options.input_skip),
                 options.seed
             )));
         }
@@ -679,6 +690,10 @@ fn run(
         (
             "harl.unet.decoder_min".to_string(),
             options.decoder_min.to_string(),
+        ),
+        (
+            "harl.unet.input_skip".to_string(),
+            options.input_skip.to_string(),
         ),
         ("harl.unet.classes".to_string(), classes.to_string()),
         ("harl.training.steps".to_string(), state.step.to_string()),

@@ -12,6 +12,11 @@
 //!   -> conv3x3 to the class logits [B, K, S, S]
 //! ```
 //!
+//! With `input_skip` the last decoder block also takes the grey input itself (a skip at
+//! full resolution, which the paper's network has none of): the finest encoder feature
+//! is at S/2, where a pedestrian two pixels wide is one, and the pixels that decide
+//! whether a far pedestrian is a blob of 12 (README, "The shipped model") are at S.
+//!
 //! `c(n) = max(1, round(n * width))`: width 1 is the paper's network (about 14.3 M
 //! parameters), the same topology as the seeded models of `tools/make_unet.py`. A narrow
 //! network keeps at least `decoder_min` channels in each decoder block (16 by default,
@@ -40,6 +45,9 @@ pub struct UnetConfig {
     /// The fewest channels of a decoder block.
     #[serde(default)]
     pub decoder_min: usize,
+    /// The last decoder block also takes the input frame.
+    #[serde(default)]
+    pub input_skip: bool,
     /// Output classes (harl's table: 28).
     pub classes: usize,
     /// Side of the square input (harl's `model.input_size`, a multiple of 32).
@@ -51,6 +59,7 @@ impl Default for UnetConfig {
         Self {
             width: 0.25,
             decoder_min: 16,
+            input_skip: false,
             classes: 28,
             input: 224,
         }
@@ -194,7 +203,7 @@ impl Unet {
             blocks.push(Basic::new(cout, cout, 1, device));
             cin = cout;
         }
-        let skips = [enc[2], enc[1], enc[0], stem_ch, 0];
+        let skips = [enc[2], enc[1], enc[0], stem_ch, usize::from(c.input_skip)];
         let mut ups = Vec::new();
         let mut cy = enc[3];
         for (cs, n) in skips.into_iter().zip(DECODER) {
@@ -231,8 +240,22 @@ impl Unet {
         Self::new(c, device).load_record(model.into_record())
     }
 
+    /// Whether the last decoder block takes the frame (`UnetConfig::input_skip`): its
+    /// input has one channel more than the block before it gives.
+    pub fn takes_frame(&self) -> bool {
+        match self.ups.as_slice() {
+            [.., before, last] => {
+                let [_, cin, _, _] = last.c1.conv.weight.dims();
+                let [cout, _, _, _] = before.c2.conv.weight.dims();
+                cin == cout + 1
+            }
+            _ => false,
+        }
+    }
+
     /// Logits [B, K, S, S] of frames [B, 1, S, S].
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let frame = self.takes_frame().then(|| x.clone());
         let f1 = relu(self.stem.forward(x));
         let mut h = max_pool2d(
             f1.clone(),
@@ -251,7 +274,7 @@ impl Unet {
         let f5 = features.pop().expect("four stages");
         let mut skips: Vec<Option<Tensor<4>>> = features.into_iter().rev().map(Some).collect();
         skips.push(Some(f1));
-        skips.push(None);
+        skips.push(frame);
         let mut y = f5;
         for (up, skip) in self.ups.iter().zip(skips) {
             let [_, _, h, w] = y.dims();
