@@ -1684,7 +1684,7 @@ mod model {
 
     /// The shipped model's unsafe-flag agreement with the ground truth's labels on
     /// `sim_low_full.mcap`, and its recall of the unsafe frames, at least (measured
-    /// with tract: 0.777 and 0.677, 63 of 93; a margin of a few frames for other
+    /// with tract: 0.772 and 0.688, 64 of 93; a margin of a few frames for other
     /// CPUs' kernels). Issue 11 aims at 0.97 and 0.95: raise these as the model gets
     /// there.
     const AGREEMENT: f64 = 0.74;

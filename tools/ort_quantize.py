@@ -2,7 +2,7 @@
 """onnxruntime's own static quantizer beside `harl quantize`: the reference int8 model.
 
     python3 tools/ort_quantize.py --model UNET.onnx --calibrate LOG... -o UNET.ort-int8.onnx
-        [--method minmax|percentile|entropy] [--percentile 99.999] [--frames 256]
+        [--method minmax|percentile|entropy] [--percentile 99.999] [--frames 256] [--reduce-range]
 
 Takes the same calibration frames as `harl quantize` (the same count, spread the same way
 over the logs' camera frames: frame i of N is frame floor(i * total / N)), preprocessed
@@ -60,6 +60,8 @@ def main():
     p.add_argument("--method", choices=["minmax", "percentile", "entropy"], default="percentile")
     p.add_argument("--percentile", type=float, default=99.999)
     p.add_argument("--frames", type=int, default=256)
+    p.add_argument("--reduce-range", action="store_true",
+                   help="7-bit weights (onnxruntime's reduce_range), as `harl quantize --weights reduced`")
     a = p.parse_args()
     import onnx
 
@@ -71,7 +73,7 @@ def main():
     start = time.perf_counter()
     quantize_static(a.model, a.output, Frames(inputs, name), quant_format=QuantFormat.QDQ,
                     per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                    calibrate_method=method, extra_options=extra)
+                    calibrate_method=method, reduce_range=a.reduce_range, extra_options=extra)
     # onnxruntime keeps the float model's shapes, batch dimension included; harl pins the
     # batch to 1, which a symbolic N in those shapes contradicts: they are dropped.
     m = onnx.load(a.output)
