@@ -43,8 +43,9 @@ def nearest_other(classes, ped):
 
 
 def perturb(classes, way):
+    """The map with its pedestrians changed one of the WAYS ("none": as it is)."""
     ped = classes == PEDESTRIAN
-    if not ped.any():
+    if way == "none" or not ped.any():
         return classes
     out = classes.copy()
     if way == "dilate":

@@ -46,6 +46,7 @@ done
 python3 tests/python/check_verbatim.py "$harl"
 python3 tests/python/check_quality.py "$harl"
 python3 tests/python/check_annotations.py "$harl"
+python3 tests/python/check_flag_sensitivity.py "$harl"
 python3 tests/python/check_report.py "$harl" target/test-artifacts/report.png
 python3 tests/python/check_deploy.py
 python3 tests/python/check_s3.py "$harl"
