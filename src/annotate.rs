@@ -108,7 +108,7 @@ impl Annotator {
                 continue;
             }
             let c = component(
-                map,
+                (&map.data, map.size),
                 start,
                 |class| groups.is_vehicle(class),
                 &mut self.seen,

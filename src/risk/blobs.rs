@@ -265,7 +265,7 @@ impl BlobFinder {
         generation: u32,
     ) -> Blob {
         let c = component(
-            map,
+            (&map.data, map.size),
             start,
             |class| groups.of(class) & PEDESTRIAN != 0,
             &mut self.seen,
@@ -302,17 +302,17 @@ pub struct Component {
 }
 
 /// Grows the 8-connected component of the pixels whose class is a `member` from
-/// `start`, marking each pixel it takes with `mark` in `seen` (one entry a pixel;
-/// pixels already marked are taken as visited). `stack` is scratch space.
+/// `start` in `classes`, a square of side `n` row after row (a [`ClassMap`]'s data),
+/// marking each pixel it takes with `mark` in `seen` (one entry a pixel; pixels already
+/// marked are taken as visited). `stack` is scratch space.
 pub fn component(
-    map: &ClassMap,
+    (classes, n): (&[u8], usize),
     start: usize,
     member: impl Fn(u8) -> bool,
     seen: &mut [u32],
     mark: u32,
     stack: &mut Vec<u32>,
 ) -> Component {
-    let n = map.size;
     let (x0, y0) = ((start % n) as u32, (start / n) as u32);
     let mut c = Component {
         pixels: 0,
@@ -335,7 +335,7 @@ pub fn component(
         for ny in y.saturating_sub(1)..=(y + 1).min(n - 1) {
             for nx in x.saturating_sub(1)..=(x + 1).min(n - 1) {
                 let q = ny * n + nx;
-                if seen[q] != mark && member(map.data[q]) {
+                if seen[q] != mark && member(classes[q]) {
                     seen[q] = mark;
                     stack.push(q as u32);
                 }

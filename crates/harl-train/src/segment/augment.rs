@@ -145,10 +145,6 @@ impl Window {
 /// one of that component's pixels. The map must hold at least one such pixel.
 fn component_pixel(rng: &mut Rng, map: &[u8], side: usize, classes: &[u8]) -> usize {
     let member = |c: u8| classes.contains(&c);
-    let class_map = harl::map::ClassMap {
-        size: side,
-        data: harl::bytes::SharedBytes::from_vec(map.to_vec()),
-    };
     let (mut seen, mut stack) = (vec![0u32; map.len()], Vec::new());
     // Each component's first pixel (in row order) and size.
     let mut components = Vec::new();
@@ -156,7 +152,7 @@ fn component_pixel(rng: &mut Rng, map: &[u8], side: usize, classes: &[u8]) -> us
         if seen[i] == 0 && member(c) {
             let mark = components.len() as u32 + 1;
             let grown =
-                harl::risk::blobs::component(&class_map, i, member, &mut seen, mark, &mut stack);
+                harl::risk::blobs::component((map, side), i, member, &mut seen, mark, &mut stack);
             components.push((i, grown.pixels as usize, mark));
         }
     }
