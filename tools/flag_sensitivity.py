@@ -28,8 +28,10 @@ import tempfile
 import numpy as np
 from scipy import ndimage
 from mcap.reader import make_reader
-from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import mcap_copy  # noqa: E402
 
 PEDESTRIAN = 12
 WAYS = ("dilate", "erode", "down", "up")
@@ -66,32 +68,24 @@ def perturb(classes, way):
 
 def rewrite(src, dst, way):
     """Copies src to dst with every semantic map perturbed."""
-    factory = DecoderFactory()
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        writer = Writer(g)
-        writer.start()
-        schemas, channels, decoder = {}, {}, None
-        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            if schema is not None and schema.id not in schemas:
-                schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0), channel.metadata
-                )
-            data = message.data
-            if channel.topic == SEMANTIC:
-                if decoder is None:
-                    decoder = factory.decoder_for(channel.message_encoding, schema)
-                image = decoder(data)
-                if len(image.data) != image.width * image.height:
-                    sys.exit(f"{src}: {SEMANTIC}: expected one byte a pixel, found {len(image.data)} bytes "
-                             f"for {image.width}x{image.height}")
-                classes = np.frombuffer(image.data, dtype=np.uint8).reshape(image.height, image.width)
-                image.data = perturb(classes, way).tobytes()
-                data = image.SerializeToString()
-            writer.add_message(channels[channel.id], log_time=message.log_time, data=data,
-                               publish_time=message.publish_time, sequence=message.sequence)
-        writer.finish()
+    decoders = DecoderFactory()
+    decoder = None
+
+    def edit(schema, channel, message):
+        nonlocal decoder
+        if channel.topic != SEMANTIC:
+            return None
+        if decoder is None:
+            decoder = decoders.decoder_for(channel.message_encoding, schema)
+        image = decoder(message.data)
+        if len(image.data) != image.width * image.height:
+            sys.exit(f"{src}: {SEMANTIC}: expected one byte a pixel, found {len(image.data)} bytes "
+                     f"for {image.width}x{image.height}")
+        classes = np.frombuffer(image.data, dtype=np.uint8).reshape(image.height, image.width)
+        image.data = perturb(classes, way).tobytes()
+        return image.SerializeToString()
+
+    mcap_copy.copy(src, dst, edit, library="harl flag_sensitivity")
 
 
 def flags(harl, log, out):

@@ -32,34 +32,23 @@ from collections import Counter
 from mcap.reader import make_reader
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 LABEL = "/harl/reward"
+sys.path.insert(0, os.path.join(REPO, "tools"))
+import mcap_copy  # noqa: E402
 
 
 def rewrite(src, dst, compression=CompressionType.ZSTD, chunk_size=1024 * 1024,
             chunking=True, extras=False):
     """Copies every message of SRC into DST with the Python writer's settings."""
-    with open(src, "rb") as f, open(dst, "wb") as out:
-        reader = make_reader(f)
-        w = Writer(out, chunk_size=chunk_size, compression=compression, use_chunking=chunking)
-        w.start(profile=reader.get_header().profile, library="check_verbatim")
-        schemas, channels = {}, {}
-        for schema, channel, m in reader.iter_messages(log_time_order=False):
-            if channel.id not in channels:
-                sid = 0
-                if schema is not None:
-                    if schema.id not in schemas:
-                        schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
-                    sid = schemas[schema.id]
-                channels[channel.id] = w.register_channel(
-                    channel.topic, channel.message_encoding, sid, channel.metadata)
-            w.add_message(channels[channel.id], m.log_time, m.data, m.publish_time, m.sequence)
-        if extras:
-            w.add_attachment(1, 2, "calibration.yaml", "application/yaml", b"fx: 1000\n" * 50)
-            w.add_metadata("vehicle", {"id": "test-7", "fleet": "ci"})
-        w.finish()
+    def finish(w):
+        w.add_attachment(1, 2, "calibration.yaml", "application/yaml", b"fx: 1000\n" * 50)
+        w.add_metadata("vehicle", {"id": "test-7", "fleet": "ci"})
+
+    mcap_copy.copy(src, dst, compression=compression, chunk_size=chunk_size, chunking=chunking,
+                   library="check_verbatim", finish=finish if extras else None)
 
 
 def chunks(path):
