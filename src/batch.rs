@@ -136,10 +136,8 @@ pub struct BatchOptions {
     pub shard: Shard,
     /// The configuration.
     pub config: Config,
-    /// Where maps come from.
+    /// Where maps come from (with its inference threads).
     pub source: Source,
-    /// Threads for compression and inference.
-    pub threads: usize,
 }
 
 /// The manifest's inputs, sorted and deduplicated, with the output name of each
@@ -352,7 +350,7 @@ pub fn run(o: &BatchOptions) -> Result<ShardReport, Error> {
                         o.config.clone(),
                         o.source.clone(),
                         name.clone(),
-                        crate::mcap_io::write_options(&o.config.output, o.threads),
+                        crate::mcap_io::write_options(&o.config.output),
                     );
                     let (out, sink) =
                         crate::files::Output::create_if(&output.to_string(), condition)?;

@@ -32,6 +32,8 @@ use crate::risk::RiskTracker;
 use crate::segment::{ModelSource, NoMap, Source};
 use crate::{distance, reward};
 
+mod merge;
+
 /// Items per batch handed between stages.
 const BATCH: usize = 128;
 /// Batches a channel holds before its sender waits.
@@ -151,10 +153,17 @@ enum ToDecode {
 }
 
 enum ToWrite {
-    Copy(Item),
-    Label { log_time: u64, bytes: Vec<u8> },
-    Semantic { log_time: u64, bytes: Vec<u8> },
-    Annotations { log_time: u64, bytes: Vec<u8> },
+    /// A record of the input, with the latest camera log time inside it.
+    Copy { item: Item, camera: Option<u64> },
+    /// One of harl's messages for the frame being done.
+    Own {
+        channel: OutputChannel,
+        log_time: u64,
+        bytes: Vec<u8>,
+    },
+    /// The frame at this log time is done, labelled or not.
+    FrameDone(u64),
+    /// The run's figures for the metadata record; nothing is written for frames after it.
     Metadata(BTreeMap<String, String>),
 }
 
@@ -294,9 +303,22 @@ fn read_stage<R: Read>(
         };
         // A record inside a chunk reaches the writer with the chunk.
         let is_chunk = matches!(item, Item::Chunk(_));
-        let copied = sidecar
-            || reader.from_chunk()
-            || (to_write.push(ToWrite::Copy(item)) && (!is_chunk || to_write.flush()));
+        let copied = sidecar || reader.from_chunk() || {
+            let is_camera = |channel: &u16| roles.get(channel) == Some(&Role::Camera);
+            let camera = match &item {
+                Item::Message { header, .. } if is_camera(&header.channel_id) => {
+                    Some(header.log_time)
+                }
+                Item::Chunk(chunk) => chunk
+                    .messages
+                    .iter()
+                    .filter(|(channel, ..)| is_camera(channel))
+                    .map(|&(_, log_time, _)| log_time)
+                    .max(),
+                _ => None,
+            };
+            to_write.push(ToWrite::Copy { item, camera }) && (!is_chunk || to_write.flush())
+        };
         if !sent || !copied {
             return Ok(out);
         }
@@ -551,6 +573,9 @@ fn risk_stage(
                 Ok(map) => map,
                 Err(no) => {
                     report.skip(no.reason());
+                    if !to_write.push(ToWrite::FrameDone(t)) {
+                        return report;
+                    }
                     continue;
                 }
             };
@@ -560,7 +585,11 @@ fn risk_stage(
             if write_semantic {
                 let bytes = crate::proto::mono8_image(t, map.size as u32, map.data.to_vec())
                     .encode_to_vec();
-                if !to_write.push(ToWrite::Semantic { log_time: t, bytes }) {
+                if !to_write.push(ToWrite::Own {
+                    channel: OutputChannel::Semantic,
+                    log_time: t,
+                    bytes,
+                }) {
                     return report;
                 }
             }
@@ -570,6 +599,9 @@ fn risk_stage(
                 } else {
                     "no acceleration sample within max_sample_gap_s"
                 });
+                if !to_write.push(ToWrite::FrameDone(t)) {
+                    return report;
+                }
                 continue;
             };
             let estimate = distance::estimate(
@@ -610,7 +642,11 @@ fn risk_stage(
             if let Some(a) = annotator.as_mut() {
                 let size = crate::annotate::image_size(&frame.frame.image);
                 let bytes = a.annotate(t, size, &map, &risk, &label).encode_to_vec();
-                if !to_write.push(ToWrite::Annotations { log_time: t, bytes }) {
+                if !to_write.push(ToWrite::Own {
+                    channel: OutputChannel::Annotations,
+                    log_time: t,
+                    bytes,
+                }) {
                     return report;
                 }
             }
@@ -619,12 +655,19 @@ fn risk_stage(
             report.reward_min = report.reward_min.min(terms.total);
             report.reward_max = report.reward_max.max(terms.total);
             report.reward_sum += terms.total;
-            if !to_write.push(ToWrite::Label {
+            if !(to_write.push(ToWrite::Own {
+                channel: OutputChannel::Reward,
                 log_time: t,
                 bytes: config.output.label_encoding.encode(&label),
-            }) {
+            }) && to_write.push(ToWrite::FrameDone(t)))
+            {
                 return report;
             }
+        }
+        // Labels on as soon as a batch is done: the writer holds the input's records
+        // until the labels that go before them are known.
+        if !to_write.flush() {
+            return report;
         }
     }
     let mut metadata = BTreeMap::new();
@@ -654,6 +697,7 @@ fn write_stage<W: Write + Seek>(
     mut rx: Receiver<Vec<ToWrite>>,
     mut writer: LogWriter<W>,
     mut metadata: BTreeMap<String, String>,
+    sidecar: bool,
     file: &str,
     aborted: &AtomicBool,
 ) -> Result<W, Error> {
@@ -661,29 +705,38 @@ fn write_stage<W: Write + Seek>(
         file: file.to_string(),
         message: e.to_string(),
     };
+    // Where harl's messages go among the input's is decided by the data alone
+    // ([`merge`]), so the output's bytes do not depend on the stages' timing.
+    let mut merge = if sidecar {
+        merge::Merge::alone()
+    } else {
+        merge::Merge::default()
+    };
+    let mut emit = |out: merge::Out<Item, (OutputChannel, u64, Vec<u8>)>| match out {
+        merge::Out::Copy(item) => writer.copy(&item).map_err(fail),
+        merge::Out::Own((channel, log_time, bytes)) => {
+            writer.write(channel, log_time, &bytes).map_err(fail)
+        }
+    };
     while let Some(batch) = rx.blocking_recv() {
         for msg in batch {
             match msg {
-                ToWrite::Copy(item) => writer.copy(&item).map_err(fail)?,
-                ToWrite::Label { log_time, bytes } => {
-                    writer
-                        .write(OutputChannel::Reward, log_time, &bytes)
-                        .map_err(fail)?;
+                ToWrite::Copy { item, camera } => merge.copy(item, camera),
+                ToWrite::Own {
+                    channel,
+                    log_time,
+                    bytes,
+                } => merge.own((channel, log_time, bytes)),
+                ToWrite::FrameDone(log_time) => merge.frame_done(log_time),
+                ToWrite::Metadata(extra) => {
+                    metadata.extend(extra);
+                    merge.end_frames();
                 }
-                ToWrite::Semantic { log_time, bytes } => {
-                    writer
-                        .write(OutputChannel::Semantic, log_time, &bytes)
-                        .map_err(fail)?;
-                }
-                ToWrite::Annotations { log_time, bytes } => {
-                    writer
-                        .write(OutputChannel::Annotations, log_time, &bytes)
-                        .map_err(fail)?;
-                }
-                ToWrite::Metadata(extra) => metadata.extend(extra),
             }
         }
+        merge.drain(&mut emit)?;
     }
+    merge.finish(&mut emit)?;
     if aborted.load(Ordering::Acquire) {
         return Err(Error::Write {
             file: file.to_string(),
@@ -939,7 +992,7 @@ where
         let file = input_name.clone();
         let abort = aborted.clone();
         let write = tokio::task::spawn_blocking(move || {
-            write_stage(write_rx, writer, metadata, &file, &abort)
+            write_stage(write_rx, writer, metadata, sidecar, &file, &abort)
         });
         (
             read.await,

@@ -505,7 +505,7 @@ async fn label(
         m.workers = 1;
     }
     let config = s.config.clone();
-    let write_options = crate::mcap_io::write_options(&config.output, 1).disable_seeking(true);
+    let write_options = crate::mcap_io::write_options(&config.output).disable_seeking(true);
     let options = LabelOptions {
         sidecar: q.sidecar,
         annotate: q.annotate,

@@ -35,10 +35,8 @@ pub struct WatchOptions {
     pub once: bool,
     /// The configuration.
     pub config: Config,
-    /// Where maps come from.
+    /// Where maps come from (with its inference threads).
     pub source: Source,
-    /// Threads for compression and inference.
-    pub threads: usize,
 }
 
 /// The output of `input` (under `src`) in `dst`: the same path below it, named
@@ -97,7 +95,6 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
         once,
         config,
         source,
-        threads,
     } = options;
     if let Some(dir) = src.as_local()
         && !dir.is_dir()
@@ -158,7 +155,7 @@ pub fn run(options: WatchOptions) -> Result<(), Error> {
                     config.clone(),
                     source.clone(),
                     name.clone(),
-                    crate::mcap_io::write_options(&config.output, threads),
+                    crate::mcap_io::write_options(&config.output),
                 );
                 crate::files::label_paths(input, &output.to_string(), options, Arc::new(Quiet))
             });

@@ -263,6 +263,80 @@ mod label {
         );
     }
 
+    /// The same input and configuration give the same bytes, whatever the threads and
+    /// however the stages' timing falls (a model slows the labels against the copies);
+    /// and where labels sit follows from the data: in a re-written log each label comes
+    /// after the next frame's camera message and before the one after it.
+    #[test]
+    fn the_same_input_gives_the_same_bytes_and_labels_sit_by_their_frames() {
+        let dir = scratch("deterministic");
+        let rewrite = dir.join("rewrite.toml");
+        std::fs::write(&rewrite, "[output]\ncopy_chunks = false\n").expect("config");
+        let tiny = fixture("models/unet_tiny.onnx");
+        let (rewrite, tiny) = (rewrite.to_str().unwrap(), tiny.to_str().unwrap());
+        let model = ["--model", tiny, "--prefer-model", "--engine", "tract"];
+        let both = ["--write-semantic", "--annotate"];
+        // Each as stored (chunks copied verbatim) and re-written; and a sidecar.
+        let runs: [(&str, &str, &[&str]); 7] = [
+            (
+                "sidecar",
+                "crossing.mcap",
+                &["--sidecar", "--write-semantic"],
+            ),
+            ("sim", "sim_low_full.mcap", &[]),
+            ("sim-rewrite", "sim_low_full.mcap", &[]),
+            ("python", "crossing.mcap", &both),
+            ("python-rewrite", "crossing.mcap", &both),
+            ("model", "crossing.mcap", &model),
+            ("model-rewrite", "crossing.mcap", &model),
+        ];
+        for (name, input, extra) in runs {
+            let input = fixture(input);
+            let outs: Vec<Vec<u8>> = ["1", "2", "1"]
+                .iter()
+                .enumerate()
+                .map(|(k, threads)| {
+                    let out = dir.join(format!("{name}-{k}.mcap"));
+                    let mut args = vec!["--quiet", "--threads", threads];
+                    args.extend_from_slice(extra);
+                    if name.ends_with("rewrite") {
+                        args.extend(["--config", rewrite]);
+                    }
+                    label_ok(input.to_str().unwrap(), out.to_str().unwrap(), &args);
+                    std::fs::read(&out).expect("output")
+                })
+                .collect();
+            assert!(
+                outs[0] == outs[1] && outs[1] == outs[2],
+                "{name}: outputs differ"
+            );
+            if !name.ends_with("rewrite") {
+                continue;
+            }
+            let order = messages(&dir.join(format!("{name}-0.mcap")));
+            let at = |topic: &str| -> Vec<(u64, usize)> {
+                order
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, m)| m.0 == topic)
+                    .map(|(k, m)| (m.1, k))
+                    .collect()
+            };
+            let (frames, labels) = (at("/camera/image"), at("/harl/reward"));
+            assert_eq!(labels.len(), frames.len(), "{name}: a label a frame");
+            for (k, &(t, pos)) in labels.iter().enumerate() {
+                assert_eq!(t, frames[k].0, "{name}: labels in frame order");
+                if k + 2 < frames.len() {
+                    assert!(
+                        frames[k + 1].1 < pos && pos < frames[k + 2].1,
+                        "{name}: label {k} at record {pos}, frames at {:?}",
+                        &frames[k..k + 3]
+                    );
+                }
+            }
+        }
+    }
+
     /// Issue 9, item 2: a run that labels nothing is a failure, not a success.
     #[test]
     fn a_run_that_labels_no_frame_exits_3_unless_allow_empty() {
@@ -913,7 +987,7 @@ mod backpressure {
         };
         let config = harl::Config::default();
         let options = LabelOptions {
-            write_options: harl::mcap_io::write_options(&config.output, 1),
+            write_options: harl::mcap_io::write_options(&config.output),
             config,
             sidecar: false,
             recover: false,

@@ -168,7 +168,7 @@ struct BatchArgs {
     shard_count: Option<u64>,
     #[command(flatten)]
     setup: Setup,
-    /// Threads for compression and inference (default: the cores).
+    /// Threads for inference (default: the cores).
     #[arg(long)]
     threads: Option<usize>,
 }
@@ -261,7 +261,7 @@ struct WatchArgs {
     once: bool,
     #[command(flatten)]
     setup: Setup,
-    /// Threads for compression and inference (default: all cores).
+    /// Threads for inference (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
 }
@@ -375,7 +375,7 @@ struct LabelArgs {
     /// Label what is readable of a truncated or corrupt log, and say where it stopped.
     #[arg(long)]
     recover: bool,
-    /// Threads for compression and inference (default: all cores).
+    /// Threads for inference (default: all cores).
     #[arg(long)]
     threads: Option<usize>,
     /// A ResNet18-UNet in ONNX: segments the camera frames of logs without semantic maps.
@@ -497,7 +497,7 @@ fn label(args: LabelArgs) -> Result<(), Error> {
         Some(b) => Arc::new(Bar(b.clone())),
         None => Arc::new(Quiet),
     };
-    let write_options = harl::mcap_io::write_options(&config.output, threads);
+    let write_options = harl::mcap_io::write_options(&config.output);
     let mut model_load_s = None;
     let mut metadata = std::collections::BTreeMap::new();
     let mut engine_choice = None;
@@ -637,7 +637,6 @@ fn watch(args: WatchArgs) -> Result<(), Error> {
         once: args.once,
         config,
         source,
-        threads,
     })
 }
 
@@ -875,7 +874,6 @@ fn batch(args: BatchArgs) -> Result<(), Failure> {
         shard,
         config,
         source,
-        threads,
     })
     .map_err(|e| match e.kind() {
         // A write that failed mid-batch is worth a retry of the index.

@@ -3,9 +3,12 @@
 
 use crate::config::{Compression, Output};
 
-/// mcap write options from the `[output]` configuration and the thread count: one
-/// thread compresses inline, more hand chunks to zstd's own workers.
-pub fn write_options(output: &Output, threads: usize) -> mcap::WriteOptions {
+/// mcap write options from the `[output]` configuration. Chunks are compressed inline,
+/// on the writer's thread: zstd's multi-threaded output differs from its inline output
+/// (though not between worker counts), so a thread count here would make a log's bytes
+/// depend on `--threads` and the machine's cores. On the 2-core machines measured,
+/// inline was also the faster (README, "Output").
+pub fn write_options(output: &Output) -> mcap::WriteOptions {
     let compression = match output.compression {
         Compression::Zstd => Some(mcap::Compression::Zstd),
         Compression::Lz4 => Some(mcap::Compression::Lz4),
@@ -16,5 +19,5 @@ pub fn write_options(output: &Output, threads: usize) -> mcap::WriteOptions {
         .chunk_size(Some(output.chunk_size))
         .compression_level(output.compression_level)
         .library(concat!("harl ", env!("CARGO_PKG_VERSION")))
-        .compression_threads(if threads <= 1 { 0 } else { threads as u32 })
+        .compression_threads(0)
 }

@@ -220,7 +220,8 @@ impl<W: Write> VerbatimWriter<W> {
         }
         // harl's messages so far go out first, in a chunk of their own: a reader going
         // through the file in order (pairing each frame with its label) then finds a
-        // label at most an input chunk (and the pipeline's depth) after its frame.
+        // label at most one input chunk after the chunk of its frame (the pipeline's
+        // merge decides which messages come before this chunk).
         self.close_chunk()?;
         let start = self.pos;
         let mut head = vec![op::CHUNK];

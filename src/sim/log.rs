@@ -120,7 +120,7 @@ impl<W: Write + Seek> SimLog<W> {
     /// A log written to `out`; `file` names it in errors.
     pub fn new(out: W, file: &str) -> Result<Self, SimError> {
         let fail = |e: mcap::McapError| SimError::write(file, e);
-        let mut writer = crate::mcap_io::write_options(&crate::config::Output::default(), 1)
+        let mut writer = crate::mcap_io::write_options(&crate::config::Output::default())
             .create(out)
             .map_err(fail)?;
         let mut channels = [0u16; TOPICS.len()];

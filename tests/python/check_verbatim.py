@@ -15,6 +15,8 @@ For every variant it checks:
 - every input chunk that holds no earlier labels is in the output byte for byte
   (compression, records); chunks that do are written anew without the old labels;
 - the labels equal those of the re-writing run, message for message;
+- a second run at --threads 1 writes the same bytes (and the re-writing run too): where
+  harl's messages go follows from the input, not from the stages' timing;
 - the TypeScript reader (@mcap/core, tests/ts/read_mcap.mjs) reads the output through
   its indexes and as a stream, CRCs checked, to the same messages the Python reader
   sees; the statistics record counts what is there.
@@ -116,6 +118,9 @@ def main():
             print("check_verbatim: `harl config` has no `copy_chunks = true`")
             return 1
 
+        other_config = os.path.join(tmp, "other.toml")
+        with open(other_config, "w") as f:
+            f.write("[reward]\nzeta = 0.2\neta = 5.0\neps = 2.0\nmu = 0.1\nxi = 0.25\n")
         variants = {}
         for base in ["crossing", "sim_low_full"]:
             src = os.path.join(REPO, "fixtures", f"{base}.mcap")
@@ -130,9 +135,13 @@ def main():
                 path = os.path.join(tmp, f"{base}.{name}.mcap")
                 rewrite(src, path, **kw)
                 variants[f"{base}.{name}"] = path
-            # Labelled before: harl's own output, and that output re-chunked.
+            # Labelled before: harl's own output, and that output re-chunked. Under
+            # other reward weights, so that no chunk of old labels is one this run
+            # writes anew (harl's output is deterministic: under the same configuration
+            # it writes those very chunks again, and this check could not tell).
             once = os.path.join(tmp, f"{base}.labelled.mcap")
-            subprocess.run([harl, "label", src, "-o", once, "--quiet"], check=True)
+            subprocess.run([harl, "label", src, "-o", once, "--quiet", "--config", other_config],
+                           check=True)
             variants[f"{base}.relabel"] = once
             mixed = os.path.join(tmp, f"{base}.mixed.mcap")
             rewrite(once, mixed)
@@ -145,6 +154,14 @@ def main():
             subprocess.run([harl, "label", path, "-o", ref, "--quiet", "--config", ref_config],
                            check=True)
             bad = []
+            for first, extra in ((out, []), (ref, ["--config", ref_config])):
+                again = first + ".again"
+                subprocess.run([harl, "label", path, "-o", again, "--quiet", "--threads", "1"]
+                               + extra, check=True)
+                with open(first, "rb") as a, open(again, "rb") as b:
+                    if a.read() != b.read():
+                        bad.append(f"a second run at --threads 1 wrote other bytes than "
+                                   f"{os.path.basename(first)}")
             if "relabel" not in name:
                 r = subprocess.run([sys.executable, os.path.join(REPO, "tests", "python",
                                     "check_output.py"), path, out], capture_output=True, text=True)

@@ -3,13 +3,13 @@
 //! A frame's observation is its camera image through harl's own preprocessing (the
 //! UNet's grey, resized, normalised input, so the trainer sees what the labeller saw),
 //! its semantic map and the ego speed; its action and reward come from the frame's
-//! `/harl/reward` label. The log is read once, as a stream. The labeller writes a frame's
-//! label after the frame's own image and map (and after later input messages), in frame
-//! order, so a frame is final once a later frame's label arrives (its own label may come
-//! before the copy of its own image): the buffer holds the undecoded messages from the
-//! second-newest label to the reader. How far labels trail their frames in the file
-//! depends on how busy the labeller was (its copy-through runs ahead of the UNet and the
-//! risk tracker), so the buffer is bounded by frames, not log time: at most
+//! `/harl/reward` label. The log is read once, as a stream. Labels come in frame order,
+//! so a frame is final once a later frame's label arrives: the buffer holds the
+//! undecoded messages from the second-newest label to the reader. harl now writes a
+//! frame's label right after the record or chunk holding the next frame's image, a
+//! place fixed by the log; logs labelled by earlier builds have labels trailing by as
+//! much as the labeller was busy (and, seen under load, a label before the copy of its
+//! own image), so the buffer is bounded by frames, not log time: at most
 //! [`MAX_WAITING_FRAMES`] frames wait for a label; past that the oldest is dropped.
 //!
 //! Episodes end at the simulator's `/sim/episode` END markers (success and collision are

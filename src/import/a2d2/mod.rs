@@ -302,7 +302,10 @@ pub fn plan(args: &A2d2Args) -> Result<Plan, ImportError> {
         classes,
         class_list,
         action: args.action,
-        write_options: crate::mcap_io::write_options(&crate::Config::default().output, threads),
+        // Camera frames are most of an import's bytes: their chunks go to zstd's
+        // workers. The bytes then depend on whether --threads is 1 (inline) or more.
+        write_options: crate::mcap_io::write_options(&crate::Config::default().output)
+            .compression_threads(if threads <= 1 { 0 } else { threads as u32 }),
     })
 }
 

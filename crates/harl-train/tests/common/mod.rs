@@ -16,7 +16,7 @@ pub fn label_as(sim: &Path, out: &Path, encoding: harl::label_codec::LabelEncodi
     let mut config = harl::Config::default();
     config.output.label_encoding = encoding;
     let label = LabelOptions {
-        write_options: harl::mcap_io::write_options(&config.output, 1),
+        write_options: harl::mcap_io::write_options(&config.output),
         config,
         sidecar: false,
         recover: false,
