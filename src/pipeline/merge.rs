@@ -10,8 +10,8 @@
 //! are in time order that is right after the record or chunk holding the frame, or,
 //! for the last frame of a chunk, after the chunk that follows it; frames after the last
 //! copy that qualifies go at the end. A copy is written once every frame before the
-//! camera time so far is known, which a later frame being done (or harl having nothing
-//! more to write) says, since frames are done in log-time order.
+//! camera time so far is known: frames are done in log-time order, so a frame at or
+//! after that time being done says so, as does harl having nothing more to write.
 //!
 //! Copies wait in memory meanwhile, as many as the reader runs ahead of the risk
 //! stage, which the pipeline's bounded channels limit; records after the last camera
@@ -274,9 +274,11 @@ mod tests {
         // c2 waits until a frame at or after 10 is done.
         m.own("l10");
         drain(&mut m, &mut out);
+        assert_eq!(names(&out), ["c1"]);
         m.frame_done(10);
         drain(&mut m, &mut out);
-        // c3 waits for a frame at or after 20; then the frame at 10 goes before it.
+        // The frame at 10 goes before c3, which waits for a frame at or after 20.
+        assert_eq!(names(&out), ["c1", "c2", "l10"]);
         m.own("l20");
         m.frame_done(20);
         drain(&mut m, &mut out);
