@@ -569,98 +569,97 @@ fn risk_stage(
             report.frames += 1;
             let t = frame.frame.log_time;
             progress.advance(report.frames, t);
-            let map = match map {
-                Ok(map) => map,
-                Err(no) => {
-                    report.skip(no.reason());
-                    if !to_write.push(ToWrite::FrameDone(t)) {
+            // Every frame ends in a done marker, labelled or not (the writer's merge).
+            'frame: {
+                let map = match map {
+                    Ok(map) => map,
+                    Err(no) => {
+                        report.skip(no.reason());
+                        break 'frame;
+                    }
+                };
+                // The tracker sees every frame with a map, labelled or not.
+                tracker.set_focal_px(frame.focal_px);
+                let risk = tracker.update_at(&map, t as f64 * 1e-9);
+                if write_semantic {
+                    let bytes = crate::proto::mono8_image(t, map.size as u32, map.data.to_vec())
+                        .encode_to_vec();
+                    if !to_write.push(ToWrite::Own {
+                        channel: OutputChannel::Semantic,
+                        log_time: t,
+                        bytes,
+                    }) {
                         return report;
                     }
-                    continue;
                 }
-            };
-            // The tracker sees every frame with a map, labelled or not.
-            tracker.set_focal_px(frame.focal_px);
-            let risk = tracker.update_at(&map, t as f64 * 1e-9);
-            if write_semantic {
-                let bytes = crate::proto::mono8_image(t, map.size as u32, map.data.to_vec())
-                    .encode_to_vec();
+                let (Some(speed), Some(acceleration)) = (frame.speed, frame.acceleration) else {
+                    report.skip(if frame.speed.is_none() {
+                        "no speed sample within max_sample_gap_s"
+                    } else {
+                        "no acceleration sample within max_sample_gap_s"
+                    });
+                    break 'frame;
+                };
+                let estimate = distance::estimate(
+                    &risk.blobs,
+                    config.distance.pedestrian_height_m,
+                    frame.focal_px,
+                );
+                let d = distance::frame_distance(estimate, frame.distance, frame.collided);
+                let terms = reward::reward(
+                    &reward::Inputs {
+                        speed,
+                        acceleration,
+                        dt: frame.dt,
+                        unsafe_: risk.unsafe_,
+                        distance: d,
+                        unseen_hazard_distance: unseen,
+                    },
+                    &config.reward,
+                );
+                let label = RewardLabel {
+                    timestamp: Some(crate::proto::timestamp(t)),
+                    reward: terms.total,
+                    safety: terms.safety,
+                    efficiency: terms.efficiency,
+                    smoothness: terms.smoothness,
+                    r#unsafe: risk.unsafe_,
+                    risk_probability: risk.probability,
+                    risk_total: risk.total,
+                    risk_pedestrian: risk.pedestrian,
+                    risk_crossing: risk.crossing,
+                    risk_history: risk.history,
+                    speed_mps: speed,
+                    acceleration_mps2: acceleration,
+                    dt_s: frame.dt,
+                    pedestrian_distance_m: d,
+                    action: frame.action,
+                };
+                if let Some(a) = annotator.as_mut() {
+                    let size = crate::annotate::image_size(&frame.frame.image);
+                    let bytes = a.annotate(t, size, &map, &risk, &label).encode_to_vec();
+                    if !to_write.push(ToWrite::Own {
+                        channel: OutputChannel::Annotations,
+                        log_time: t,
+                        bytes,
+                    }) {
+                        return report;
+                    }
+                }
+                report.labelled += 1;
+                report.unsafe_frames += u64::from(risk.unsafe_);
+                report.reward_min = report.reward_min.min(terms.total);
+                report.reward_max = report.reward_max.max(terms.total);
+                report.reward_sum += terms.total;
                 if !to_write.push(ToWrite::Own {
-                    channel: OutputChannel::Semantic,
+                    channel: OutputChannel::Reward,
                     log_time: t,
-                    bytes,
+                    bytes: config.output.label_encoding.encode(&label),
                 }) {
                     return report;
                 }
             }
-            let (Some(speed), Some(acceleration)) = (frame.speed, frame.acceleration) else {
-                report.skip(if frame.speed.is_none() {
-                    "no speed sample within max_sample_gap_s"
-                } else {
-                    "no acceleration sample within max_sample_gap_s"
-                });
-                if !to_write.push(ToWrite::FrameDone(t)) {
-                    return report;
-                }
-                continue;
-            };
-            let estimate = distance::estimate(
-                &risk.blobs,
-                config.distance.pedestrian_height_m,
-                frame.focal_px,
-            );
-            let d = distance::frame_distance(estimate, frame.distance, frame.collided);
-            let terms = reward::reward(
-                &reward::Inputs {
-                    speed,
-                    acceleration,
-                    dt: frame.dt,
-                    unsafe_: risk.unsafe_,
-                    distance: d,
-                    unseen_hazard_distance: unseen,
-                },
-                &config.reward,
-            );
-            let label = RewardLabel {
-                timestamp: Some(crate::proto::timestamp(t)),
-                reward: terms.total,
-                safety: terms.safety,
-                efficiency: terms.efficiency,
-                smoothness: terms.smoothness,
-                r#unsafe: risk.unsafe_,
-                risk_probability: risk.probability,
-                risk_total: risk.total,
-                risk_pedestrian: risk.pedestrian,
-                risk_crossing: risk.crossing,
-                risk_history: risk.history,
-                speed_mps: speed,
-                acceleration_mps2: acceleration,
-                dt_s: frame.dt,
-                pedestrian_distance_m: d,
-                action: frame.action,
-            };
-            if let Some(a) = annotator.as_mut() {
-                let size = crate::annotate::image_size(&frame.frame.image);
-                let bytes = a.annotate(t, size, &map, &risk, &label).encode_to_vec();
-                if !to_write.push(ToWrite::Own {
-                    channel: OutputChannel::Annotations,
-                    log_time: t,
-                    bytes,
-                }) {
-                    return report;
-                }
-            }
-            report.labelled += 1;
-            report.unsafe_frames += u64::from(risk.unsafe_);
-            report.reward_min = report.reward_min.min(terms.total);
-            report.reward_max = report.reward_max.max(terms.total);
-            report.reward_sum += terms.total;
-            if !(to_write.push(ToWrite::Own {
-                channel: OutputChannel::Reward,
-                log_time: t,
-                bytes: config.output.label_encoding.encode(&label),
-            }) && to_write.push(ToWrite::FrameDone(t)))
-            {
+            if !to_write.push(ToWrite::FrameDone(t)) {
                 return report;
             }
         }

@@ -101,10 +101,7 @@ impl<C, H> Merge<C, H> {
                 if !self.alone && self.high.is_none_or(|m| *t >= m) {
                     break;
                 }
-                let (_, messages) = self.frames.pop_front().expect("a front frame");
-                for h in messages {
-                    emit(Out::Own(h))?;
-                }
+                self.emit_front_frame(emit)?;
             }
             if self.copies.is_empty() {
                 return Ok(());
@@ -127,12 +124,21 @@ impl<C, H> Merge<C, H> {
     pub fn finish<E>(mut self, emit: &mut impl FnMut(Out<C, H>) -> Result<(), E>) -> Result<(), E> {
         self.ended = true;
         self.drain(emit)?;
-        for (_, messages) in self.frames.drain(..) {
-            for h in messages {
-                emit(Out::Own(h))?;
-            }
+        while !self.frames.is_empty() {
+            self.emit_front_frame(emit)?;
         }
         for h in self.open.drain(..) {
+            emit(Out::Own(h))?;
+        }
+        Ok(())
+    }
+
+    /// The messages of the oldest frame not yet written, if any.
+    fn emit_front_frame<E>(
+        &mut self,
+        emit: &mut impl FnMut(Out<C, H>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        for h in self.frames.pop_front().map(|(_, m)| m).unwrap_or_default() {
             emit(Out::Own(h))?;
         }
         Ok(())
@@ -162,7 +168,7 @@ mod tests {
     }
 
     /// Feeds `events` in order, draining after each, and returns the output.
-    fn run(events: &[Ev]) -> Vec<Out<&'static str, &'static str>> {
+    fn run(events: &[Ev]) -> Output {
         let mut m = Merge::default();
         let mut out = Vec::new();
         for e in events {
