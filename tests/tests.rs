@@ -1100,6 +1100,27 @@ mod import_a2d2 {
         assert_eq!(a, b);
     }
 
+    #[test]
+    fn the_bytes_are_the_same_at_any_thread_count() {
+        let dir = scratch("a2d2-threads");
+        let seq = ["--sequence", SEQ, "--quiet"];
+        let bytes: Vec<Vec<u8>> = ["1", "2", "1", "3"]
+            .iter()
+            .enumerate()
+            .map(|(i, threads)| {
+                let out = dir.join(format!("run{i}-t{threads}.mcap"));
+                let mut extra = seq.to_vec();
+                extra.extend_from_slice(&["--threads", threads]);
+                import_ok(&root(), &out, &extra);
+                std::fs::read(&out).expect("read import")
+            })
+            .collect();
+        assert!(bytes[0].len() > 100_000, "{} bytes", bytes[0].len());
+        for (i, b) in bytes.iter().enumerate().skip(1) {
+            assert!(*b == bytes[0], "run {i} differs from run 0");
+        }
+    }
+
     fn copy_dir(from: &Path, to: &Path) {
         std::fs::create_dir_all(to).expect("mkdir");
         for entry in std::fs::read_dir(from).expect("read_dir") {

@@ -81,7 +81,8 @@ pub struct A2d2Args {
     /// How pedal and brake become the action.
     #[command(flatten)]
     pub action: ActionMapping,
-    /// Threads for compression (default: all cores).
+    /// zstd's compression workers, beside the thread that reads (default: all cores;
+    /// the output's bytes are the same for any count).
     #[arg(long)]
     pub threads: Option<usize>,
     /// No progress bar and no summary line.
@@ -303,9 +304,11 @@ pub fn plan(args: &A2d2Args) -> Result<Plan, ImportError> {
         class_list,
         action: args.action,
         // Camera frames are most of an import's bytes: their chunks go to zstd's
-        // workers. The bytes then depend on whether --threads is 1 (inline) or more.
+        // workers, at least one. zstd's output is the same for any number of workers
+        // (though not the same as inline compression), so the bytes do not depend on
+        // --threads.
         write_options: crate::mcap_io::write_options(&crate::Config::default().output)
-            .compression_threads(if threads <= 1 { 0 } else { threads as u32 }),
+            .compression_threads(u32::try_from(threads.max(1)).unwrap_or(u32::MAX)),
     })
 }
 
