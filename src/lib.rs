@@ -31,6 +31,7 @@ pub mod annotate;
 pub mod batch;
 pub mod bench;
 pub mod bytes;
+pub mod calibrate;
 pub mod compare;
 pub mod config;
 pub mod decode;

@@ -8,6 +8,7 @@
 )]
 
 mod batch;
+mod calibrate;
 mod quantize;
 mod ros2;
 mod serve;
@@ -48,6 +49,20 @@ mod util {
 
     pub fn stderr(out: &Output) -> String {
         String::from_utf8_lossy(&out.stderr).into_owned()
+    }
+
+    /// A run that failed with exit status `code` and said `text` on stderr.
+    pub fn assert_fails(out: &Output, code: i32, text: &str) {
+        let err = stderr(out);
+        assert_eq!(out.status.code(), Some(code), "{err}");
+        assert!(err.contains(text), "expected {text:?} in: {err}");
+    }
+
+    /// `harl label INPUT -o OUTPUT EXTRA...`.
+    pub fn label(input: &str, output: &str, extra: &[&str]) -> Output {
+        let mut args = vec!["label", input, "-o", output];
+        args.extend_from_slice(extra);
+        harl(&args)
     }
 
     /// `harl label INPUT -o OUTPUT EXTRA...`, which must succeed.
@@ -629,32 +644,20 @@ mod config {
         let dir = scratch("config-bad");
         let bad_key = dir.join("bad_key.toml");
         std::fs::write(&bad_key, "[reward]\nzeta = 0.1\nzetta = 3\n").expect("write");
-        let out = harl(&[
-            "label",
+        let out = label(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             dir.join("o.mcap").to_str().unwrap(),
-            "--config",
-            bad_key.to_str().unwrap(),
-        ]);
-        assert_eq!(out.status.code(), Some(2));
-        assert!(stderr(&out).contains("zetta"), "{}", stderr(&out));
+            &["--config", bad_key.to_str().unwrap()],
+        );
+        assert_fails(&out, 2, "zetta");
         let bad_value = dir.join("bad_value.toml");
         std::fs::write(&bad_value, "[align]\nmax_sample_gap_s = -1.0\n").expect("write");
-        let out = harl(&[
-            "label",
+        let out = label(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             dir.join("o.mcap").to_str().unwrap(),
-            "--config",
-            bad_value.to_str().unwrap(),
-        ]);
-        assert_eq!(out.status.code(), Some(2));
-        assert!(
-            stderr(&out).contains("align.max_sample_gap_s"),
-            "{}",
-            stderr(&out)
+            &["--config", bad_value.to_str().unwrap()],
         );
+        assert_fails(&out, 2, "align.max_sample_gap_s");
         assert_eq!(listing(&dir), vec!["bad_key.toml", "bad_value.toml"]);
     }
 
@@ -695,20 +698,12 @@ mod config {
         assert!(fired.iter().filter(|f| **f).count() > default_fired);
         // A renamed topic that the log lacks: a missing channel, exit 3.
         std::fs::write(&cfg, "[topics]\nspeed = \"/can/speed\"\n").expect("write");
-        let out = harl(&[
-            "label",
+        let out = label(
             fixture("crossing.mcap").to_str().unwrap(),
-            "-o",
             dir.join("c.mcap").to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-        ]);
-        assert_eq!(out.status.code(), Some(3));
-        assert!(
-            stderr(&out).contains("missing channel /can/speed"),
-            "{}",
-            stderr(&out)
+            &["--config", cfg.to_str().unwrap()],
         );
+        assert_fails(&out, 3, "missing channel /can/speed");
     }
 }
 
@@ -775,12 +770,7 @@ mod bad_input {
         let dir = scratch(&format!("bad-{}", name.replace('.', "-")));
         let out = dir.join("out.mcap");
         let input = fixture(&format!("bad/{name}"));
-        let run = harl(&[
-            "label",
-            input.to_str().unwrap(),
-            "-o",
-            out.to_str().unwrap(),
-        ]);
+        let run = label(input.to_str().unwrap(), out.to_str().unwrap(), &[]);
         let err = stderr(&run);
         assert_eq!(run.status.code(), Some(3), "{err}");
         let lines: Vec<&str> = err.lines().collect();
@@ -851,18 +841,12 @@ mod bad_input {
     fn missing_file_and_directory() {
         let dir = scratch("bad-missing");
         let out = dir.join("out.mcap");
-        let run = harl(&[
-            "label",
+        let run = label(
             dir.join("nope.mcap").to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-        ]);
-        assert_eq!(run.status.code(), Some(3));
-        assert!(
-            stderr(&run).contains("nope.mcap: cannot open"),
-            "{}",
-            stderr(&run)
+            &[],
         );
+        assert_fails(&run, 3, "nope.mcap: cannot open");
         let run = harl(&["label", dir.to_str().unwrap(), "-o", out.to_str().unwrap()]);
         assert_eq!(run.status.code(), Some(3));
         assert!(listing(&dir).is_empty());
@@ -873,12 +857,7 @@ mod bad_input {
         let dir = scratch("bad-same");
         let copy = dir.join("in.mcap");
         std::fs::copy(fixture("crossing.mcap"), &copy).expect("copy");
-        let run = harl(&[
-            "label",
-            copy.to_str().unwrap(),
-            "-o",
-            copy.to_str().unwrap(),
-        ]);
+        let run = label(copy.to_str().unwrap(), copy.to_str().unwrap(), &[]);
         assert_eq!(run.status.code(), Some(2));
         assert_eq!(
             std::fs::read(&copy).expect("read"),
@@ -891,13 +870,11 @@ mod bad_input {
         let dir = scratch("recover");
         let out = dir.join("out.mcap");
         let input = fixture("bad/truncated.mcap");
-        let run = harl(&[
-            "label",
+        let run = label(
             input.to_str().unwrap(),
-            "-o",
             out.to_str().unwrap(),
-            "--recover",
-        ]);
+            &["--recover"],
+        );
         let err = stderr(&run);
         assert!(run.status.success(), "{err}");
         assert!(
@@ -1429,18 +1406,12 @@ mod import_a2d2 {
         assert_eq!(json(&speed.4)["speed_mps"], 5.0);
         assert_eq!(metadata(&log)["package"], "camera_lidar");
         // harl label then asks for a model.
-        let run = harl(&[
-            "label",
+        let run = label(
             log.to_str().unwrap(),
-            "-o",
             dir.join("l.mcap").to_str().unwrap(),
-        ]);
-        assert_eq!(run.status.code(), Some(3));
-        assert!(
-            stderr(&run).contains("missing channel /camera/semantic"),
-            "{}",
-            stderr(&run)
+            &[],
         );
+        assert_fails(&run, 3, "missing channel /camera/semantic");
         assert!(stderr(&run).contains("--model"), "{}", stderr(&run));
     }
 
@@ -1591,12 +1562,7 @@ mod import_a2d2 {
             "-o",
             out_dir.join("o.mcap").to_str().unwrap(),
         ]);
-        assert_eq!(run.status.code(), Some(3));
-        assert!(
-            stderr(&run).contains("nowhere: cannot read"),
-            "{}",
-            stderr(&run)
-        );
+        assert_fails(&run, 3, "nowhere: cannot read");
         fails_cleanly(
             &root(),
             &out_dir,
@@ -1837,8 +1803,7 @@ mod model {
         let out = dir.join("out.mcap");
         // Without a model the semantic channel is missing.
         let run = harl(&["label", log.to_str().unwrap(), "-o", out.to_str().unwrap()]);
-        assert_eq!(run.status.code(), Some(3));
-        assert!(stderr(&run).contains("give --model"), "{}", stderr(&run));
+        assert_fails(&run, 3, "give --model");
         label_ok(
             log.to_str().unwrap(),
             out.to_str().unwrap(),
@@ -2049,17 +2014,17 @@ mod model {
         let out = dir.join("out.mcap");
         let input = fixture("bad/corrupt_camera.mcap");
         for threads in ["1", "2"] {
-            let run = harl(&[
-                "label",
+            let run = label(
                 input.to_str().unwrap(),
-                "-o",
                 out.to_str().unwrap(),
-                "--model",
-                &model("unet_tiny.onnx"),
-                "--prefer-model",
-                "--threads",
-                threads,
-            ]);
+                &[
+                    "--model",
+                    &model("unet_tiny.onnx"),
+                    "--prefer-model",
+                    "--threads",
+                    threads,
+                ],
+            );
             let err = stderr(&run);
             assert_eq!(run.status.code(), Some(3), "{err}");
             assert!(

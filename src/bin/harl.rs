@@ -96,6 +96,57 @@ enum Command {
     Batch(BatchArgs),
     /// Make a float UNet a static int8 (QDQ) model, calibrated on the frames of logs.
     Quantize(QuantizeArgs),
+    /// Bias a UNet's pedestrian logit so that its unsafe flags match the ground truth's
+    /// on logs with ground-truth maps (the least bias reaching --recall, or the best
+    /// agreement), and write the model with that bias.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(clap::Args)]
+struct CalibrateArgs {
+    /// The float32 ONNX model (harl's model contract).
+    #[arg(long)]
+    model: PathBuf,
+    /// Logs with ground-truth maps (harl simulate, harl import a2d2), not the ones the
+    /// model trained on.
+    #[arg(long, required = true, num_args = 1..)]
+    logs: Vec<PathBuf>,
+    /// The model to write, with the chosen bias.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Biases to try on the pedestrian logit, comma-separated (default 0 to 3 in steps
+    /// of 0.25).
+    #[arg(long, value_delimiter = ',', allow_negative_numbers = true)]
+    biases: Vec<f64>,
+    /// Take the least bias whose recall of the truth's unsafe frames reaches this share
+    /// (0 to 1); without it, the bias of the highest agreement.
+    #[arg(long, value_parser = share)]
+    recall: Option<f64>,
+    /// Every bias's figures as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Inference sessions side by side (default: the cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// The inference engine (as for `harl label`).
+    #[arg(long, value_enum, default_value = "auto")]
+    engine: harl::segment::engine::EngineKind,
+    /// The onnxruntime shared library (as for `harl label`).
+    #[arg(long)]
+    ort_lib: Option<PathBuf>,
+    /// A TOML file overriding any default (the risk tracker's settings decide the flags).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// No progress bar and no summary.
+    #[arg(long, short)]
+    quiet: bool,
+}
+
+fn share(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("expected a share from 0 to 1, found {s}")),
+    }
 }
 
 #[derive(clap::Args)]
@@ -721,6 +772,112 @@ fn quantize(args: QuantizeArgs) -> Result<(), Error> {
     Ok(())
 }
 
+fn calibrate(args: CalibrateArgs) -> Result<(), Error> {
+    let config = match &args.config {
+        Some(path) => Config::from_file(path)?,
+        None => Config::default(),
+    };
+    let started = std::time::Instant::now();
+    let options = harl::calibrate::Options {
+        model: args.model.clone(),
+        logs: args.logs.clone(),
+        output: args.output.clone(),
+        biases: if args.biases.is_empty() {
+            harl::calibrate::default_biases()
+        } else {
+            args.biases.clone()
+        },
+        recall: args.recall,
+        engine: args.engine,
+        ort_lib: args.ort_lib.clone(),
+        threads: args
+            .threads
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)),
+    };
+    let bar = (!args.quiet).then(|| progress_bar(None));
+    let progress = |done: u64, total: Option<u64>| {
+        if let Some(b) = &bar {
+            if let Some(n) = total
+                && b.length() != Some(n)
+            {
+                b.set_length(n);
+            }
+            b.set_position(done);
+        }
+    };
+    let result = harl::calibrate::run(&options, &config, &progress);
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let s = result?;
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1}", 100.0 * v));
+    let iou = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    if let Some(path) = &args.json {
+        let rows: Vec<serde_json::Value> = s
+            .rows
+            .iter()
+            .map(|r| {
+                serde_json::json!({
+                    "bias": r.bias, "frames": r.frames, "agreement": r.agreement(),
+                    "recall": r.recall(), "precision": r.precision(),
+                    "pedestrian_iou": r.pedestrian_iou(), "truth_unsafe": r.truth_unsafe,
+                    "model_unsafe": r.model_unsafe,
+                })
+            })
+            .collect();
+        let doc = serde_json::json!({
+            "model": args.model, "output": args.output, "class": s.class,
+            "earlier_bias": s.earlier_bias, "chosen": s.rows[s.chosen].bias,
+            "meets_recall": s.meets_recall, "recall_wanted": args.recall,
+            "frames_without_truth": s.without_truth, "rows": rows,
+        });
+        let text = serde_json::to_string_pretty(&doc).map_err(|e| Error::Write {
+            file: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        harl::files::write_atomic(path, text.as_bytes())?;
+    }
+    if !s.meets_recall {
+        tracing::warn!(
+            "no bias tried reaches recall {}: took the highest recall, {} %",
+            args.recall.unwrap_or(0.0),
+            pct(s.rows[s.chosen].recall())
+        );
+    }
+    if !args.quiet {
+        let mut out = String::from(
+            "| bias | agreement % | recall % | precision % | pedestrian IoU |\n| --- | --- | --- | --- | --- |\n",
+        );
+        for (i, r) in s.rows.iter().enumerate() {
+            out.push_str(&format!(
+                "| {}{} | {} | {} | {} | {} |\n",
+                r.bias,
+                if i == s.chosen { " (chosen)" } else { "" },
+                pct(r.agreement()),
+                pct(r.recall()),
+                pct(r.precision()),
+                iou(r.pedestrian_iou()),
+            ));
+        }
+        print!("{out}");
+        let chosen = &s.rows[s.chosen];
+        eprintln!(
+            "harl: {}: pedestrian bias {} (class {}, {} in all) on {} frames with ground truth ({} without) into {} ({:.1} MB) in {:.1} s, engine {}",
+            args.model.display(),
+            chosen.bias,
+            s.class,
+            s.earlier_bias + chosen.bias,
+            chosen.frames,
+            s.without_truth,
+            args.output.display(),
+            s.bytes as f64 / 1e6,
+            started.elapsed().as_secs_f64(),
+            s.engine,
+        );
+    }
+    Ok(())
+}
+
 fn simulate(args: SimulateArgs) -> Result<(), Error> {
     let options = harl::sim::RunOptions {
         episodes: args.episodes,
@@ -799,6 +956,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
         Command::Import { dataset } => Ok(import(dataset)?),
         Command::Simulate(args) => Ok(simulate(args)?),
         Command::Quantize(args) => Ok(quantize(args)?),
+        Command::Calibrate(args) => Ok(calibrate(args)?),
         Command::Serve(args) => Ok(serve(args)?),
         Command::Watch(args) => Ok(watch(args)?),
         Command::Compare(args) => Ok(compare(args)?),
