@@ -88,9 +88,11 @@ fn what_calibrate_reports_is_what_label_gives_with_the_written_model() {
         Some(recall(usize::from(want > 0.0)) >= 0.8)
     );
     let row = &rows[usize::from(want > 0.0)];
+    // The shipped model carries a bias already; the written one adds to it.
+    let earlier = doc["earlier_bias"].as_f64().expect("earlier_bias");
     assert_eq!(
         metadata(&out, "harl.calibration.bias").as_deref(),
-        Some(&*format!("{want}"))
+        Some(&*format!("{}", earlier + want))
     );
     // harl label with the written model, against harl label with the log's own maps.
     let truth = flags(&dir, "truth", None);
@@ -113,10 +115,10 @@ fn what_calibrate_reports_is_what_label_gives_with_the_written_model() {
     );
     // Calibrating the written model again adds to its bias.
     let (again, doc) = calibrated(&dir, "again", out.to_str().unwrap(), &["--biases", "0.5"]);
-    assert_eq!(doc["earlier_bias"].as_f64(), Some(want));
+    assert_eq!(doc["earlier_bias"].as_f64(), Some(earlier + want));
     assert_eq!(
         metadata(&again, "harl.calibration.bias").as_deref(),
-        Some(&*format!("{}", want + 0.5))
+        Some(&*format!("{}", earlier + want + 0.5))
     );
 }
 

@@ -1745,11 +1745,12 @@ mod model {
 
     /// The shipped model's unsafe-flag agreement with the ground truth's labels on
     /// `sim_low_full.mcap`, and its recall of the unsafe frames, at least (measured
-    /// with tract: 0.772 and 0.688, 64 of 93; a margin of a few frames for other
-    /// CPUs' kernels). Issue 11 aims at 0.97 and 0.95: raise these as the model gets
-    /// there.
-    const AGREEMENT: f64 = 0.74;
-    const RECALL: f64 = 0.62;
+    /// with tract: 0.734 and 0.796, 74 of 93; a margin of a few frames for other
+    /// CPUs' kernels). Its pedestrian bias was chosen for a recall of 0.95 on other
+    /// logs, which costs this one episode agreement (without the bias: 0.804 and
+    /// 0.667). Issue 11 aims at 0.97 and 0.95: raise these as the model gets there.
+    const AGREEMENT: f64 = 0.71;
+    const RECALL: f64 = 0.76;
 
     /// `fixtures/models/unet_sim.onnx` (trained by `harl-train segment` on simulator
     /// logs of other seeds, fixtures/README.md) labels the simulator fixture nearly as
