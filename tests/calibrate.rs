@@ -67,7 +67,7 @@ fn metadata(model: &Path, key: &str) -> Option<String> {
 }
 
 #[test]
-fn what_calibrate_reports_is_what_label_gives_with_the_written_model() {
+fn what_calibrate_reports_is_what_label_then_gives() {
     let dir = scratch("calibrate-agrees");
     let (out, doc) = calibrated(
         &dir,
