@@ -24,12 +24,13 @@ use tract_onnx::pb::{ModelProto, StringStringEntryProto};
 
 use crate::align::{AlignedFrame, Aligner, Event};
 use crate::config::Config;
-use crate::decode::{ChannelDecoder, Role};
+use crate::decode::{ChannelDecoder, DecodeError, Role};
 use crate::error::Error;
 use crate::map::ClassMap;
 use crate::mcap_io::walk::{self, Record};
 use crate::risk::tracker::RiskTracker;
 use crate::segment::engine::{self, EngineKind, ModelError, Session};
+use crate::segment::model::FrameError;
 use crate::segment::preprocess::{normalised_input, to_grey};
 
 /// The biases tried when none are given: 0 to 3 in steps of 0.25.
@@ -189,7 +190,7 @@ impl Margins {
 struct Pending {
     frame: AlignedFrame,
     truth: Option<ClassMap>,
-    margins: Option<Result<Margins, String>>,
+    margins: Option<Result<Margins, FrameError>>,
 }
 
 /// The trackers of one log.
@@ -248,13 +249,30 @@ impl Run<'_> {
             let t = p.frame.frame.log_time;
             let margins = match p.margins {
                 Some(Ok(m)) => m,
-                Some(Err(message)) => {
+                Some(Err(FrameError::Image(found))) => {
+                    return Err(Error::Decode {
+                        file: file.to_string(),
+                        source: DecodeError {
+                            topic: self.config.topics.camera.clone(),
+                            at: format!(" message at log_time {t} ns"),
+                            expected: "a decodable camera image".into(),
+                            found,
+                        },
+                    });
+                }
+                Some(Err(FrameError::Inference(message))) => {
                     return Err(Error::Model(ModelError::new(
                         &self.options.model,
-                        format!("{file}: frame at log_time {t} ns: {message}"),
+                        format!(
+                            "{file}: inference failed on the frame at log_time {t} ns: {message}"
+                        ),
                     )));
                 }
-                None => unreachable!("every frame of a batch is inferred"),
+                None => {
+                    return Err(Error::Usage(format!(
+                        "internal error: {file}: the frame at log_time {t} ns was not segmented"
+                    )));
+                }
             };
             let t_s = t as f64 * 1e-9;
             let truth = p.truth.map(|map| {
@@ -342,18 +360,7 @@ impl Run<'_> {
                 Record::Channel(chan) => {
                     if let Some(role) = Role::of_topic(&chan.topic, config) {
                         semantic_seen |= role == Role::Semantic;
-                        let d = ChannelDecoder::new(
-                            role,
-                            &chan.topic,
-                            &chan.encoding,
-                            chan.schema.as_ref(),
-                            config,
-                        )
-                        .map_err(|source| Error::Decode {
-                            file: file.clone(),
-                            source,
-                        })?;
-                        decoders.insert(chan.id, d);
+                        decoders.insert(chan.id, chan.decoder(role, config, &file)?);
                     }
                 }
                 Record::Message(chan, log_time, data) => {
@@ -400,23 +407,24 @@ fn margins_of(
     size: usize,
     classes: usize,
     class: usize,
-) -> Result<Margins, String> {
-    let grey = to_grey(&frame.frame.image, config.model.luma)
-        .map_err(|m| format!("expected a camera image, found {m}"))?;
+) -> Result<Margins, FrameError> {
+    let grey = to_grey(&frame.frame.image, config.model.luma).map_err(FrameError::Image)?;
     let input = normalised_input(&grey, size, &config.model);
     let plane = size * size;
-    let mut out = Err("the model returned no output".to_string());
-    session.run(&input, &mut |logits| {
-        out = if logits.len() == classes * plane {
-            Ok(Margins::of(logits, classes, class, plane))
-        } else {
-            Err(format!(
-                "expected {} logits, found {}",
-                classes * plane,
-                logits.len()
-            ))
-        };
-    })?;
+    let mut out = Err(FrameError::Inference("the model returned no output".into()));
+    session
+        .run(&input, &mut |logits| {
+            out = if logits.len() == classes * plane {
+                Ok(Margins::of(logits, classes, class, plane))
+            } else {
+                Err(FrameError::Inference(format!(
+                    "expected {} logits, found {}",
+                    classes * plane,
+                    logits.len()
+                )))
+            };
+        })
+        .map_err(FrameError::Inference)?;
     out
 }
 

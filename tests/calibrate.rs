@@ -148,6 +148,12 @@ fn bad_inputs_get_one_line_and_leave_nothing() {
         3,
         "no_semantic.mcap: missing channel /camera/semantic (ground-truth semantic maps)",
     );
+    let corrupt = fixture("bad/corrupt_camera.mcap");
+    assert_fails(
+        &run(&["--logs", corrupt.to_str().unwrap()]),
+        3,
+        "corrupt_camera.mcap: /camera/image message at log_time 1500000000 ns: expected a decodable camera image",
+    );
     assert_fails(
         &run(&["--logs", &log, "--recall", "1.5"]),
         2,

@@ -26,6 +26,28 @@ pub struct Chan {
     pub schema: Option<Schema>,
 }
 
+impl Chan {
+    /// This channel's decoder in `role`; one harl cannot build is `file`'s error.
+    pub fn decoder(
+        &self,
+        role: crate::decode::Role,
+        config: &crate::config::Config,
+        file: &str,
+    ) -> Result<crate::decode::ChannelDecoder, Error> {
+        crate::decode::ChannelDecoder::new(
+            role,
+            &self.topic,
+            &self.encoding,
+            self.schema.as_ref(),
+            config,
+        )
+        .map_err(|source| Error::Decode {
+            file: file.to_string(),
+            source,
+        })
+    }
+}
+
 /// Every record of a log, with the channel of each message.
 pub fn each(path: &Path, f: &mut dyn FnMut(Record<'_>) -> Result<(), Error>) -> Result<(), Error> {
     let file = path.display().to_string();

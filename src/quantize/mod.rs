@@ -119,18 +119,7 @@ pub fn calibration_frames(
         walk::each(log, &mut |r| {
             match r {
                 Record::Channel(chan) if chan.topic == camera => {
-                    let d = ChannelDecoder::new(
-                        Role::Camera,
-                        &chan.topic,
-                        &chan.encoding,
-                        chan.schema.as_ref(),
-                        config,
-                    )
-                    .map_err(|source| Error::Decode {
-                        file: file.clone(),
-                        source,
-                    })?;
-                    decoder = Some(d);
+                    decoder = Some(chan.decoder(Role::Camera, config, &file)?);
                 }
                 Record::Message(chan, log_time, data) if chan.topic == camera => {
                     let take = frames.len() < want && index == frames.len() * total / want;

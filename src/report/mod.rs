@@ -621,18 +621,7 @@ fn pixel_pass(
     each(path, &mut |r| {
         match r {
             Record::Channel(c) if c.topic == camera_topic => {
-                camera = ChannelDecoder::new(
-                    Role::Camera,
-                    &c.topic,
-                    &c.encoding,
-                    c.schema.as_ref(),
-                    config,
-                )
-                .map_err(|source| Error::Decode {
-                    file: file.clone(),
-                    source,
-                })
-                .map(Some)?;
+                camera = Some(c.decoder(Role::Camera, config, &file)?);
             }
             Record::Channel(c) if semantic_topics.contains(&c.topic) && semantic.is_none() => {
                 semantic = ChannelDecoder::new(
