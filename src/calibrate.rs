@@ -451,7 +451,7 @@ fn check_truth(logs: &[PathBuf], config: &Config) -> Result<(), Error> {
 }
 
 /// Camera frames the logs' summaries count, when every log has one.
-fn count_frames(logs: &[PathBuf], topic: &str) -> Option<u64> {
+pub fn count_frames(logs: &[PathBuf], topic: &str) -> Option<u64> {
     let mut total = 0;
     for log in logs {
         let mut f = std::fs::File::open(log).ok()?;

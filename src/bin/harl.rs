@@ -794,14 +794,14 @@ fn calibrate(args: CalibrateArgs) -> Result<(), Error> {
             .threads
             .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)),
     };
-    let bar = (!args.quiet).then(|| progress_bar(None));
-    let progress = |done: u64, total: Option<u64>| {
+    let bar = (!args.quiet).then(|| {
+        progress_bar(harl::calibrate::count_frames(
+            &args.logs,
+            &config.topics.camera,
+        ))
+    });
+    let progress = |done: u64, _total: Option<u64>| {
         if let Some(b) = &bar {
-            if let Some(n) = total
-                && b.length() != Some(n)
-            {
-                b.set_length(n);
-            }
             b.set_position(done);
         }
     };
