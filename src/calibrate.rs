@@ -31,7 +31,7 @@ use crate::mcap_io::walk::{self, Record};
 use crate::risk::tracker::RiskTracker;
 use crate::segment::engine::{self, EngineKind, ModelError, Session};
 use crate::segment::model::FrameError;
-use crate::segment::preprocess::{normalised_input, to_grey};
+use crate::segment::preprocess::{class_map, normalised_input, to_grey};
 
 /// The biases tried when none are given: 0 to 3 in steps of 0.25.
 pub fn default_biases() -> Vec<f64> {
@@ -128,8 +128,8 @@ pub struct Summary {
     pub engine: String,
 }
 
-/// Progress: frames done, frames in all (when the logs' summaries count them).
-pub type Progress<'a> = &'a (dyn Fn(u64, Option<u64>) + Sync);
+/// Progress: frames done (their total: [`count_frames`]).
+pub type Progress<'a> = &'a (dyn Fn(u64) + Sync);
 
 /// The per-pixel numbers a bias's map is made from: the pedestrian logit, and the
 /// largest other logit below and above the pedestrian class with its class, so that the
@@ -206,7 +206,6 @@ struct Run<'a> {
     rows: Vec<Row>,
     without_truth: u64,
     done: u64,
-    total: Option<u64>,
     progress: Progress<'a>,
 }
 
@@ -284,8 +283,12 @@ impl Run<'_> {
                 self.without_truth += 1;
             }
             for (row, tracker) in self.rows.iter_mut().zip(trackers.model.iter_mut()) {
-                let ids = margins.ids(row.bias as f32, self.class);
-                let map = ClassMap::resized(size, size, size, &ids, map_size);
+                let map = class_map(
+                    margins.ids(row.bias as f32, self.class),
+                    size,
+                    size,
+                    map_size,
+                );
                 tracker.set_focal_px(p.frame.focal_px);
                 let flag = tracker.update_at(&map, t_s).unsafe_;
                 let Some((truth_map, truth_flag)) = &truth else {
@@ -303,7 +306,7 @@ impl Run<'_> {
                 }
             }
             self.done += 1;
-            (self.progress)(self.done, self.total);
+            (self.progress)(self.done);
         }
         Ok(())
     }
@@ -612,7 +615,6 @@ pub fn run(options: &Options, config: &Config, progress: Progress<'_>) -> Result
             .collect(),
         without_truth: 0,
         done: 0,
-        total: count_frames(&options.logs, &config.topics.camera),
         progress,
     };
     for log in &options.logs {

@@ -341,10 +341,7 @@ impl Setup {
         &self,
         workers: usize,
     ) -> Result<(Config, harl::segment::Source, Option<String>), Error> {
-        let config = match &self.config {
-            Some(path) => Config::from_file(path)?,
-            None => Config::default(),
-        };
+        let config = config_of(self.config.as_deref())?;
         let Some(path) = &self.model else {
             return Ok((config, harl::segment::Source::GroundTruth, None));
         };
@@ -523,19 +520,14 @@ fn summary_line(report: &Report, input: &str, seconds: f64) -> String {
 }
 
 fn label(args: LabelArgs) -> Result<(), Error> {
-    let mut config = match &args.config {
-        Some(path) => Config::from_file(path)?,
-        None => Config::default(),
-    };
+    let mut config = config_of(args.config.as_deref())?;
     if let Some(encoding) = args.label_encoding {
         config.output.label_encoding = encoding;
     }
     if args.threads == Some(0) {
         return Err(Error::Usage("--threads must be at least 1".into()));
     }
-    let threads = args
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from));
+    let threads = args.threads.unwrap_or_else(cores);
     let started = Instant::now();
     let input = harl::files::open_input(&args.input)?;
     let total = input
@@ -610,6 +602,25 @@ fn label(args: LabelArgs) -> Result<(), Error> {
     Ok(())
 }
 
+/// The configuration `--config` names, else the defaults.
+fn config_of(path: Option<&std::path::Path>) -> Result<Config, Error> {
+    Ok(match path {
+        Some(path) => Config::from_file(path)?,
+        None => Config::default(),
+    })
+}
+
+/// `value` as pretty JSON with a final newline, written atomically to `path`.
+fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> Result<(), Error> {
+    let text = serde_json::to_string_pretty(value).expect("harl's own figures serialize");
+    harl::files::write_atomic(path, format!("{text}\n").as_bytes())
+}
+
+/// The machine's cores (1 when unknown): what `--threads` is by default.
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, usize::from)
+}
+
 /// Loads a model as the source of maps; also says which engine was chosen.
 fn load_model(
     path: &std::path::Path,
@@ -631,7 +642,7 @@ fn load_model(
 }
 
 fn serve(args: ServeArgs) -> Result<(), Error> {
-    let cores = std::thread::available_parallelism().map_or(1, usize::from);
+    let cores = cores();
     let max_concurrent = args.max_concurrent.unwrap_or(cores);
     let queue = args.queue;
     if max_concurrent == 0 {
@@ -678,7 +689,7 @@ fn watch(args: WatchArgs) -> Result<(), Error> {
     let threads = match args.threads {
         Some(0) => return Err(Error::Usage("--threads must be at least 1".into())),
         Some(n) => n,
-        None => std::thread::available_parallelism().map_or(1, usize::from),
+        None => cores(),
     };
     let (config, source, _) = args.setup.load(threads)?;
     harl::watch::run(harl::watch::WatchOptions {
@@ -717,10 +728,7 @@ fn import(dataset: harl::import::Dataset) -> Result<(), harl::import::ImportErro
 }
 
 fn quantize(args: QuantizeArgs) -> Result<(), Error> {
-    let config = match &args.config {
-        Some(path) => Config::from_file(path)?,
-        None => Config::default(),
-    };
+    let config = config_of(args.config.as_deref())?;
     let started = std::time::Instant::now();
     let options = harl::quantize::Options {
         model: args.model.clone(),
@@ -729,9 +737,7 @@ fn quantize(args: QuantizeArgs) -> Result<(), Error> {
         method: args.method,
         percentile: args.percentile,
         frames: args.frames as usize,
-        threads: args
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)),
+        threads: args.threads.unwrap_or_else(cores),
         keep_float: args.keep_float.clone(),
         weights: args.weights,
     };
@@ -773,10 +779,7 @@ fn quantize(args: QuantizeArgs) -> Result<(), Error> {
 }
 
 fn calibrate(args: CalibrateArgs) -> Result<(), Error> {
-    let config = match &args.config {
-        Some(path) => Config::from_file(path)?,
-        None => Config::default(),
-    };
+    let config = config_of(args.config.as_deref())?;
     let started = std::time::Instant::now();
     let options = harl::calibrate::Options {
         model: args.model.clone(),
@@ -790,9 +793,7 @@ fn calibrate(args: CalibrateArgs) -> Result<(), Error> {
         recall: args.recall,
         engine: args.engine,
         ort_lib: args.ort_lib.clone(),
-        threads: args
-            .threads
-            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)),
+        threads: args.threads.unwrap_or_else(cores),
     };
     let bar = (!args.quiet).then(|| {
         progress_bar(harl::calibrate::count_frames(
@@ -800,7 +801,7 @@ fn calibrate(args: CalibrateArgs) -> Result<(), Error> {
             &config.topics.camera,
         ))
     });
-    let progress = |done: u64, _total: Option<u64>| {
+    let progress = |done: u64| {
         if let Some(b) = &bar {
             b.set_position(done);
         }
@@ -831,11 +832,7 @@ fn calibrate(args: CalibrateArgs) -> Result<(), Error> {
             "meets_recall": s.meets_recall, "recall_wanted": args.recall,
             "frames_without_truth": s.without_truth, "rows": rows,
         });
-        let text = serde_json::to_string_pretty(&doc).map_err(|e| Error::Write {
-            file: path.display().to_string(),
-            message: e.to_string(),
-        })?;
-        harl::files::write_atomic(path, text.as_bytes())?;
+        write_json(path, &doc)?;
     }
     if !s.meets_recall {
         tracing::warn!(
@@ -968,10 +965,7 @@ fn run(cli: Cli) -> Result<(), Failure> {
             config,
             json,
         } => {
-            let config = match &config {
-                Some(path) => Config::from_file(path).map_err(Error::from)?,
-                None => Config::default(),
-            };
+            let config = config_of(config.as_deref())?;
             let q = harl::quality::measure(&sim, &labelled, &config, &config.quality)?;
             print!("{}", q.to_table());
             if let Some(path) = json {
@@ -1009,15 +1003,14 @@ fn batch(args: BatchArgs) -> Result<(), Failure> {
             println!("failed {}: {}", f.input, f.reason);
         }
         if let Some(path) = json {
-            let text = serde_json::to_string_pretty(&merged).expect("a report serializes");
-            harl::files::write_atomic(&path, format!("{text}\n").as_bytes())?;
+            write_json(&path, &merged)?;
         }
         return Ok(());
     }
     let threads = match args.threads {
         Some(0) => return Err(Error::Usage("--threads must be at least 1".into()).into()),
         Some(n) => n,
-        None => std::thread::available_parallelism().map_or(1, usize::from),
+        None => cores(),
     };
     let shard = harl::batch::Shard::resolve(args.shard_index, args.shard_count, &|k| {
         std::env::var(k).ok()
@@ -1089,10 +1082,7 @@ fn stop_on_signal() {
 }
 
 fn report(args: ReportArgs) -> Result<(), Error> {
-    let config = match &args.config {
-        Some(path) => Config::from_file(path).map_err(Error::from)?,
-        None => Config::default(),
-    };
+    let config = config_of(args.config.as_deref())?;
     let started = std::time::Instant::now();
     let humans = args
         .human
@@ -1124,10 +1114,7 @@ fn report(args: ReportArgs) -> Result<(), Error> {
 }
 
 fn compare(args: CompareArgs) -> Result<(), Error> {
-    let config = match &args.config {
-        Some(path) => Config::from_file(path).map_err(Error::from)?,
-        None => Config::default(),
-    };
+    let config = config_of(args.config.as_deref())?;
     let humans = args
         .human
         .iter()
@@ -1145,8 +1132,7 @@ fn compare(args: CompareArgs) -> Result<(), Error> {
     )?;
     print!("{}", c.to_table(args.list));
     if let Some(path) = &args.json {
-        let text = serde_json::to_string_pretty(&c).expect("figures serialize");
-        harl::files::write_atomic(path, format!("{text}\n").as_bytes())?;
+        write_json(path, &c)?;
     }
     Ok(())
 }

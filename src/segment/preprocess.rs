@@ -143,6 +143,12 @@ pub fn argmax_map(logits: &[f32], classes: usize, h: usize, w: usize, map_size: 
             *o = i as u8;
         }
     }
+    class_map(ids, h, w, map_size)
+}
+
+/// The map of `h` x `w` class ids, brought to `map_size` (taken as it is when it is
+/// that size already).
+pub fn class_map(ids: Vec<u8>, h: usize, w: usize, map_size: usize) -> ClassMap {
     if w == map_size && h == map_size {
         return ClassMap {
             size: map_size,
