@@ -314,6 +314,41 @@ impl<W: Write + Seek> SimLog<W> {
         self.put(Topic::Episode, t, &marker)
     }
 
+    /// Copies every message of `log`, the bytes of a finished log of this module's
+    /// topics (another [`SimLog`]'s output), into this one in its order: episodes
+    /// simulated side by side, each into a log of its own, written here one after
+    /// another. Its metadata is not copied.
+    pub fn append(&mut self, log: &[u8]) -> Result<(), SimError> {
+        let file = self.file.clone();
+        let fail = |e: mcap::McapError| SimError::write(&file, e);
+        for message in mcap::MessageStream::new(log).map_err(fail)? {
+            let message = message.map_err(fail)?;
+            let Some(k) = TOPICS
+                .iter()
+                .position(|(_, topic, _)| *topic == message.channel.topic)
+            else {
+                return Err(SimError::write(
+                    &file,
+                    format!(
+                        "expected a simulator topic in the episode to append, found {}",
+                        message.channel.topic
+                    ),
+                ));
+            };
+            self.sequence[k] = self.sequence[k].wrapping_add(1);
+            let header = MessageHeader {
+                channel_id: self.channels[k],
+                sequence: self.sequence[k],
+                log_time: message.log_time,
+                publish_time: message.publish_time,
+            };
+            self.writer
+                .write_to_known_channel(&header, &message.data)
+                .map_err(fail)?;
+        }
+        Ok(())
+    }
+
     /// Writes the metadata record `harl.simulate`, the summary and the footer.
     pub fn finish(mut self, metadata: BTreeMap<String, String>) -> Result<W, SimError> {
         let fail = |e: mcap::McapError| SimError::write(&self.file, e);

@@ -13,13 +13,23 @@
 //! flag that came too late from a policy that did not brake on it. [`Driver::ObeyRisk`]
 //! drives on the risk tracker's c_t alone, the rates the labels' flag allows without
 //! any learning.
+//!
+//! A [`Recorder`] (`--record`) writes every episode of the test as a simulator log, the
+//! very topics `harl simulate` writes, so that the policy's drives can be labelled,
+//! inspected and reported like any other: each lane writes its episode into a log of
+//! its own in memory, and the recorder appends the finished ones to the file in the
+//! order of their settings and indices, whatever order the lanes finish them in.
 
+use std::collections::BTreeMap;
+use std::io::{BufWriter, Cursor};
 use std::path::Path;
 
 use burn::module::Module;
 use burn::tensor::Device;
 use harl::Config;
+use harl::files::AtomicFile;
 use harl::segment::preprocess::{Grey, normalised_input};
+use harl::sim::log::{START_NS, SimLog};
 use harl::sim::{Occlusion, Outcome, ScenarioOptions, Sim, Traffic};
 
 use crate::features::{Featurizer, Frame};
@@ -356,6 +366,8 @@ struct Lane {
     index: u64,
     kept: std::collections::VecDeque<Kept>,
     unsafe_frames: u32,
+    /// The episode's own log and the log_time of its start, with `--record`.
+    record: Option<(SimLog<Cursor<Vec<u8>>>, u64)>,
 }
 
 impl Lane {
@@ -431,6 +443,95 @@ impl Lane {
     }
 }
 
+/// log_time between the starts of two recorded episodes, beyond the test's timeout: so
+/// that an episode's times are known when it starts, whichever lane runs it.
+const RECORD_GAP_NS: u64 = 2_000_000_000;
+
+/// The file `--record` writes: the test's episodes as one simulator log (module doc).
+pub struct Recorder {
+    log: SimLog<BufWriter<std::fs::File>>,
+    guard: AtomicFile,
+    name: String,
+    driver: String,
+    /// Episodes of the current setting that ended before an earlier one, by index.
+    pending: BTreeMap<u64, Vec<u8>>,
+    /// The current setting's next index to write.
+    next: u64,
+    /// Episodes of the earlier settings.
+    before: u64,
+    /// Episodes written.
+    written: u64,
+}
+
+impl Recorder {
+    /// A recorder writing to `path` (under a temporary name until [`Recorder::finish`]);
+    /// `driver` names who drives in the episodes' markers and controls.
+    pub fn create(path: &Path, driver: &str) -> Result<Self, String> {
+        let name = path.display().to_string();
+        let (guard, file) = AtomicFile::create(path).map_err(|e| e.to_string())?;
+        let log = SimLog::new(BufWriter::with_capacity(1 << 20, file), &name)
+            .map_err(|e| e.to_string())?;
+        Ok(Self {
+            log,
+            guard,
+            name,
+            driver: driver.to_string(),
+            pending: BTreeMap::new(),
+            next: 0,
+            before: 0,
+            written: 0,
+        })
+    }
+
+    /// The log_time at which episode `index` of the current setting starts.
+    fn base(&self, index: u64, timeout_s: f64) -> u64 {
+        let slot = (timeout_s * 1e9).ceil() as u64 + RECORD_GAP_NS;
+        START_NS + (self.before + index) * slot
+    }
+
+    /// Takes episode `index` of the current setting, the bytes of its own finished log,
+    /// and writes every episode that no earlier one still holds back.
+    fn finished(&mut self, index: u64, log: Vec<u8>) -> Result<(), String> {
+        self.pending.insert(index, log);
+        while let Some(log) = self.pending.remove(&self.next) {
+            self.log.append(&log).map_err(|e| e.to_string())?;
+            self.next += 1;
+            self.written += 1;
+        }
+        Ok(())
+    }
+
+    /// Ends a setting of `episodes` episodes (all of them written).
+    fn end_setting(&mut self, episodes: u64) {
+        debug_assert!(self.pending.is_empty() && self.next == episodes);
+        self.before += episodes;
+        self.next = 0;
+    }
+
+    /// Writes the metadata (`harl.simulate`, as `harl simulate` does, with the test's
+    /// seed so that a policy trained on the log refuses it as a test seed) and renames
+    /// the file to its name; returns the episodes written.
+    pub fn finish(self, seed: u64) -> Result<u64, String> {
+        let metadata = BTreeMap::from([
+            ("version".to_string(), env!("CARGO_PKG_VERSION").to_string()),
+            ("episodes".to_string(), self.written.to_string()),
+            ("seed".to_string(), seed.to_string()),
+            ("policy".to_string(), self.driver.clone()),
+            ("recorded_by".to_string(), "harl-train eval".to_string()),
+            (
+                "frame_period_ns".to_string(),
+                harl::sim::episode::FRAME_NS.to_string(),
+            ),
+        ]);
+        let out = self.log.finish(metadata).map_err(|e| e.to_string())?;
+        let file = out
+            .into_inner()
+            .map_err(|e| format!("{}: cannot write: {}", self.name, e.error()))?;
+        self.guard.commit(file).map_err(|e| e.to_string())?;
+        Ok(self.written)
+    }
+}
+
 /// Who drives the test.
 #[derive(Clone, Copy)]
 pub enum Driver<'a> {
@@ -458,7 +559,8 @@ impl Driver<'_> {
     }
 }
 
-/// [`run_driver`] for each of `settings`, in order, [`LANES`] episodes side by side.
+/// [`run_driver`] for each of `settings`, in order, [`LANES`] episodes side by side,
+/// each episode written to `record` when given.
 pub fn run_driver_settings(
     driver: Driver<'_>,
     harl: &Config,
@@ -466,10 +568,22 @@ pub fn run_driver_settings(
     episodes: u64,
     seed: u64,
     progress: &mut dyn FnMut(&EpisodeTrace),
+    mut record: Option<&mut Recorder>,
 ) -> Result<Vec<Cell>, String> {
     settings
         .iter()
-        .map(|&s| run_driver(driver, harl, s, episodes, seed, LANES, &mut *progress))
+        .map(|&s| {
+            run_driver(
+                driver,
+                harl,
+                s,
+                episodes,
+                seed,
+                LANES,
+                &mut *progress,
+                record.as_deref_mut(),
+            )
+        })
         .collect()
 }
 
@@ -489,6 +603,7 @@ pub fn run_settings(
         episodes,
         seed,
         progress,
+        None,
     )
 }
 
@@ -499,7 +614,11 @@ pub fn mean_success(cells: &[Cell]) -> f64 {
 
 /// Runs `episodes` episodes of `setting` with `seed` driven by `driver`, `lanes` of them
 /// side by side (the result does not depend on it: a test holds it); `progress` hears
-/// of each episode as it ends, with its trace.
+/// of each episode as it ends, with its trace; `record` writes each episode.
+#[expect(
+    clippy::too_many_arguments,
+    reason = "the test's settings and its two outlets"
+)]
 pub fn run_driver(
     driver: Driver<'_>,
     harl: &Config,
@@ -508,6 +627,7 @@ pub fn run_driver(
     seed: u64,
     lanes: usize,
     progress: &mut dyn FnMut(&EpisodeTrace),
+    mut record: Option<&mut Recorder>,
 ) -> Result<Cell, String> {
     let width = lanes.max(1) as u64;
     let options = ScenarioOptions {
@@ -519,9 +639,20 @@ pub fn run_driver(
     let mut lanes: Vec<Lane> = Vec::new();
     let (mut success, mut collision, mut timeout) = (0u64, 0u64, 0u64);
     let mut stops = Vec::new();
-    let start = |i: u64| {
+    let start = |i: u64, record: Option<&Recorder>| -> Result<Lane, String> {
         let (sim, obs) = Sim::start(options, seed, i);
-        Lane {
+        let record = match record {
+            Some(r) => {
+                let base = r.base(i, sim.info().layout.timeout_s);
+                let mut log =
+                    SimLog::new(Cursor::new(Vec::new()), &r.name).map_err(|e| e.to_string())?;
+                log.start_episode(base, sim.info(), &r.driver, sim.camera())
+                    .map_err(|e| e.to_string())?;
+                Some((log, base))
+            }
+            None => None,
+        };
+        Ok(Lane {
             sim,
             obs,
             memory: driver.memory(),
@@ -529,10 +660,15 @@ pub fn run_driver(
             index: i,
             kept: std::collections::VecDeque::with_capacity(TRACE_FRAMES),
             unsafe_frames: 0,
-        }
+            record,
+        })
     };
+    let driver_name = record
+        .as_ref()
+        .map(|r| r.driver.clone())
+        .unwrap_or_default();
     while next < episodes.min(width) {
-        lanes.push(start(next));
+        lanes.push(start(next, record.as_deref())?);
         next += 1;
     }
     while !lanes.is_empty() {
@@ -566,8 +702,35 @@ pub fn run_driver(
         let mut done = Vec::new();
         for (i, lane) in lanes.iter_mut().enumerate() {
             lane.keep(actions[i], c_t[i], &risks[i]);
+            if let Some((log, base)) = &mut lane.record {
+                let episode = lane.index as u32;
+                log.observation(*base, episode, &lane.obs)
+                    .and_then(|()| log.control(*base + lane.obs.t_ns, actions[i], &driver_name))
+                    .map_err(|e| e.to_string())?;
+            }
             lane.obs = lane.sim.step(actions[i]);
             if let Some(outcome) = lane.obs.outcome {
+                if let (Some((mut log, base)), Some(r)) =
+                    (lane.record.take(), record.as_deref_mut())
+                {
+                    // The last frame has no action: the episode ended on it.
+                    let o = &lane.obs;
+                    log.observation(base, lane.index as u32, o)
+                        .and_then(|()| {
+                            log.end_episode(
+                                base + o.t_ns,
+                                lane.sim.info(),
+                                &driver_name,
+                                o.frame + 1,
+                                o.t_ns as f64 / 1e9,
+                                outcome,
+                                lane.sim.stats(),
+                            )
+                        })
+                        .and_then(|()| log.finish(BTreeMap::new()))
+                        .map_err(|e| e.to_string())
+                        .and_then(|bytes| r.finished(lane.index, bytes.into_inner()))?;
+                }
                 match outcome {
                     Outcome::Success => success += 1,
                     Outcome::Collision => collision += 1,
@@ -581,7 +744,7 @@ pub fn run_driver(
         let mut drop = Vec::new();
         for i in done {
             if next < episodes {
-                lanes[i] = start(next);
+                lanes[i] = start(next, record.as_deref())?;
                 next += 1;
             } else {
                 drop.push(i);
@@ -590,6 +753,9 @@ pub fn run_driver(
         for i in drop.into_iter().rev() {
             lanes.swap_remove(i);
         }
+    }
+    if let Some(r) = record {
+        r.end_setting(episodes);
     }
     let n = episodes.max(1) as f64;
     Ok(Cell {
@@ -710,6 +876,7 @@ mod tests {
             7_000_001,
             LANES,
             &mut |t| traces.push(t.clone()),
+            None,
         )
         .expect("the test runs");
         assert_eq!(traces.len(), 3);

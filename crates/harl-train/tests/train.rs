@@ -13,7 +13,7 @@ use harl::segment::preprocess::{Grey, normalised_input};
 use harl::sim::policy;
 use harl::sim::{Occlusion, PolicyKind, RunOptions, ScenarioOptions, Sim, Traffic};
 use harl_train::algo::AlgoKind;
-use harl_train::dataset::{DatasetOptions, DatasetReader};
+use harl_train::dataset::{DatasetOptions, DatasetReader, End};
 use harl_train::encoder::EncoderConfig;
 use harl_train::eval::{self, Policy, Setting};
 use harl_train::features::{self, Featurizer, Frame};
@@ -870,6 +870,8 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
     };
     let run = |lanes| {
         let mut traces = Vec::new();
+        let path = f.dir.join(format!("recorded-{lanes}.mcap"));
+        let mut record = eval::Recorder::create(&path, "trained").expect("recorder");
         let cell = eval::run_driver(
             eval::Driver::Policy(&policy),
             &harl,
@@ -878,13 +880,47 @@ fn a_trained_policy_brakes_for_a_pedestrian_on_the_road_and_an_untrained_one_doe
             5_000_011,
             lanes,
             &mut |t| traces.push(t.clone()),
+            Some(&mut record),
         )
         .expect("collision test");
+        assert_eq!(record.finish(5_000_011).expect("recorded"), 9);
         traces.sort_by_key(|t| t.index);
-        (cell, traces)
+        (cell, traces, path)
     };
-    let ((side_by_side, traces), (alone, alone_traces)) = (run(8), run(1));
+    let ((side_by_side, traces, recorded), (alone, alone_traces, recorded_alone)) =
+        (run(8), run(1));
     assert_eq!(side_by_side, alone);
+    // The recording (--record) holds the episodes in their order whatever order the
+    // lanes ended them in: the same bytes. harl labels it like any simulator log: every
+    // frame the policy acted on, then the frame each episode ended on, without an
+    // action; a transition for every acted frame but a timeout's last (nothing follows
+    // it to bootstrap from); each episode ended as the test found.
+    let bytes = std::fs::read(&recorded).expect("recording");
+    assert!(bytes == std::fs::read(&recorded_alone).expect("recording"));
+    let labelled = f.dir.join("recorded.labelled.mcap");
+    common::label(&recorded, &labelled);
+    let dataset = DatasetOptions::default();
+    let mut reader = DatasetReader::new(&dataset);
+    let file = std::fs::File::open(&labelled).expect("labelled recording");
+    reader
+        .read_log(std::io::BufReader::new(file), "recorded", &mut |_| ())
+        .expect("the recording reads as training data");
+    let report = reader.finish();
+    let acted = traces.iter().map(|t| u64::from(t.frames)).sum::<u64>();
+    let count = |outcome| traces.iter().filter(|t| t.outcome == outcome).count() as u64;
+    assert_eq!(report.frames, acted + 9, "{report:?}");
+    assert_eq!(
+        report.skipped.get("no action in the label"),
+        Some(&9),
+        "{report:?}"
+    );
+    assert_eq!(report.transitions, acted - count("timeout"), "{report:?}");
+    let ends = |end| report.episodes.get(&end).copied().unwrap_or(0);
+    assert_eq!(ends(End::Goal), count("success"), "{report:?}");
+    assert_eq!(ends(End::Collision), count("collision"), "{report:?}");
+    assert_eq!(ends(End::Timeout), count("timeout"), "{report:?}");
+    assert_eq!(report.episode_count(), 9, "{report:?}");
+    assert!(report.sim_seeds.contains(&5_000_011), "{report:?}");
     // The traces (--trace) are the episodes' own too, one per episode, and add up to
     // the cell.
     assert_eq!(traces, alone_traces);
@@ -1075,6 +1111,7 @@ fn cql_td3bc_and_bppo_policies_brake_for_a_pedestrian_on_the_road() {
             5_000_011,
             2,
             &mut |t| traces.push(t.clone()),
+            None,
         )
         .expect("collision test");
         traces.sort_by_key(|t| t.index);
@@ -1242,6 +1279,16 @@ fn bad_input_gets_one_line_and_the_documented_status() {
         err.contains("critic.bpk") && err.trim().lines().count() == 1,
         "{err}"
     );
+    // A recording that cannot be written: exit 1 before any episode, naming it, and
+    // nothing left behind.
+    let record = f.dir.join("no-such-dir").join("recorded.mcap");
+    let (code, err) = eval_with("--record", &s(&record));
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("recorded.mcap") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!f.dir.join("no-such-dir").exists());
 }
 
 /// `GLIBC_TUNABLES` as `harl-train ARGS` (run with `env` added) holds it once it has

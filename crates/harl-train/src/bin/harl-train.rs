@@ -269,6 +269,10 @@ enum Command {
         /// last 3 s (speed, action, c_t; for a collision, the pedestrian hit).
         #[arg(long, value_name = "FILE")]
         trace: Option<PathBuf>,
+        /// Write every episode as a simulator log (the topics `harl simulate` writes,
+        /// the policy's actions on /vehicle/control), to label, inspect or report.
+        #[arg(long, value_name = "FILE.mcap")]
+        record: Option<PathBuf>,
         /// Drive with the action the run's critic values most among the actor's own
         /// and K evenly spaced over [-1, 1] (IQL, CQL, TD3+BC; beyond the paper).
         #[arg(long, value_name = "K", requires = "policy")]
@@ -676,15 +680,26 @@ fn ope_cmd(
     Ok(())
 }
 
+/// What `eval` writes besides its table.
+struct EvalOutputs<'a> {
+    json: Option<&'a Path>,
+    trace: Option<&'a Path>,
+    record: Option<&'a Path>,
+}
+
 fn eval_cmd(
     driver: (Option<&Path>, Option<RiskInputs>, Option<usize>),
     episodes: u64,
     traffic: &[Traffic],
     occlusion: &[Occlusion],
     seed: u64,
-    json: Option<&Path>,
-    trace: Option<&Path>,
+    out: EvalOutputs<'_>,
 ) -> Result<(), Failure> {
+    let EvalOutputs {
+        json,
+        trace,
+        record,
+    } = out;
     if episodes == 0 {
         return Err(("--episodes: expected at least 1".into(), 2));
     }
@@ -709,6 +724,21 @@ fn eval_cmd(
         ),
         _ => return Err(("expected --policy or --obey-risk".into(), 2)),
     };
+    // The recorded episodes name their driver: the policy directory's name, or
+    // obey-risk.
+    let mut recorder = match record {
+        Some(path) => {
+            let driver = match dir {
+                Some(dir) => dir.file_name().map_or_else(
+                    || dir.display().to_string(),
+                    |n| n.to_string_lossy().into_owned(),
+                ),
+                None => "obey-risk".to_string(),
+            };
+            Some(eval::Recorder::create(path, &driver).map_err(|e| (e, 1))?)
+        }
+        None => None,
+    };
     let settings: Vec<Setting> = eval::all_settings()
         .into_iter()
         .filter(|s| traffic.is_empty() || traffic.contains(&s.traffic))
@@ -718,15 +748,26 @@ fn eval_cmd(
     bar.set_message("collision test");
     let started = std::time::Instant::now();
     let mut lines = Vec::new();
-    let cells = eval::run_driver_settings(driver, &harl, &settings, episodes, seed, &mut |t| {
-        bar.inc(1);
-        if trace.is_some() {
-            lines.extend(serde_json::to_vec(t).expect("a trace serialises"));
-            lines.push(b'\n');
-        }
-    })
+    let cells = eval::run_driver_settings(
+        driver,
+        &harl,
+        &settings,
+        episodes,
+        seed,
+        &mut |t| {
+            bar.inc(1);
+            if trace.is_some() {
+                lines.extend(serde_json::to_vec(t).expect("a trace serialises"));
+                lines.push(b'\n');
+            }
+        },
+        recorder.as_mut(),
+    )
     .map_err(|e| (format!("{name}: {e}"), 1))?;
     bar.finish_and_clear();
+    if let Some(recorder) = recorder {
+        recorder.finish(seed).map_err(|e| (e, 1))?;
+    }
     if let Some(path) = trace {
         fit::write_atomic(path, &lines).map_err(|e| (e.to_string(), e.exit_code()))?;
     }
@@ -1009,6 +1050,7 @@ fn main() {
             seed,
             json,
             trace,
+            record,
             q_select,
         } => eval_cmd(
             (policy.as_deref(), obey_risk, q_select),
@@ -1016,8 +1058,11 @@ fn main() {
             &traffic,
             &occlusion,
             seed,
-            json.as_deref(),
-            trace.as_deref(),
+            EvalOutputs {
+                json: json.as_deref(),
+                trace: trace.as_deref(),
+                record: record.as_deref(),
+            },
         ),
     };
     if let Err((message, code)) = result {
