@@ -164,6 +164,11 @@ fn bad_inputs_get_one_line_and_leave_nothing() {
         2,
         "--biases: expected finite numbers",
     );
+    assert_fails(
+        &run(&["--logs", &log, "--threads", "0"]),
+        2,
+        "--threads must be at least 1",
+    );
     let not_a_model = dir.join("model.onnx");
     std::fs::write(&not_a_model, b"not onnx").expect("write");
     let mut args = vec!["calibrate", "--model", not_a_model.to_str().unwrap()];

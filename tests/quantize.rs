@@ -241,4 +241,22 @@ fn quantize_model_refuses_bad_inputs_with_one_line() {
         "{}",
         stderr(&run)
     );
+    let run = harl(&[
+        "quantize",
+        "--model",
+        &model("unet_sim.onnx"),
+        "--calibrate",
+        sim.to_str().unwrap(),
+        "-o",
+        o,
+        "--threads",
+        "0",
+    ]);
+    assert_eq!(run.status.code(), Some(2), "{}", stderr(&run));
+    assert!(
+        stderr(&run).contains("--threads must be at least 1"),
+        "{}",
+        stderr(&run)
+    );
+    assert!(!out.exists());
 }

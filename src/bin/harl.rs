@@ -524,10 +524,7 @@ fn label(args: LabelArgs) -> Result<(), Error> {
     if let Some(encoding) = args.label_encoding {
         config.output.label_encoding = encoding;
     }
-    if args.threads == Some(0) {
-        return Err(Error::Usage("--threads must be at least 1".into()));
-    }
-    let threads = args.threads.unwrap_or_else(cores);
+    let threads = threads_of(args.threads)?;
     let started = Instant::now();
     let input = harl::files::open_input(&args.input)?;
     let total = input
@@ -621,6 +618,15 @@ fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, usize::from)
 }
 
+/// `--threads`: the machine's cores when not given; 0 is refused (exit 2).
+fn threads_of(threads: Option<usize>) -> Result<usize, Error> {
+    match threads {
+        Some(0) => Err(Error::Usage("--threads must be at least 1".into())),
+        Some(n) => Ok(n),
+        None => Ok(cores()),
+    }
+}
+
 /// Loads a model as the source of maps; also says which engine was chosen.
 fn load_model(
     path: &std::path::Path,
@@ -686,11 +692,7 @@ fn watch(args: WatchArgs) -> Result<(), Error> {
             args.interval
         )));
     }
-    let threads = match args.threads {
-        Some(0) => return Err(Error::Usage("--threads must be at least 1".into())),
-        Some(n) => n,
-        None => cores(),
-    };
+    let threads = threads_of(args.threads)?;
     let (config, source, _) = args.setup.load(threads)?;
     harl::watch::run(harl::watch::WatchOptions {
         src: harl::storage::Location::parse(&args.src)?,
@@ -737,7 +739,7 @@ fn quantize(args: QuantizeArgs) -> Result<(), Error> {
         method: args.method,
         percentile: args.percentile,
         frames: args.frames as usize,
-        threads: args.threads.unwrap_or_else(cores),
+        threads: threads_of(args.threads)?,
         keep_float: args.keep_float.clone(),
         weights: args.weights,
     };
@@ -793,7 +795,7 @@ fn calibrate(args: CalibrateArgs) -> Result<(), Error> {
         recall: args.recall,
         engine: args.engine,
         ort_lib: args.ort_lib.clone(),
-        threads: args.threads.unwrap_or_else(cores),
+        threads: threads_of(args.threads)?,
     };
     let bar = (!args.quiet).then(|| {
         progress_bar(harl::calibrate::count_frames(
@@ -1007,11 +1009,7 @@ fn batch(args: BatchArgs) -> Result<(), Failure> {
         }
         return Ok(());
     }
-    let threads = match args.threads {
-        Some(0) => return Err(Error::Usage("--threads must be at least 1".into()).into()),
-        Some(n) => n,
-        None => cores(),
-    };
+    let threads = threads_of(args.threads)?;
     let shard = harl::batch::Shard::resolve(args.shard_index, args.shard_count, &|k| {
         std::env::var(k).ok()
     })?;
