@@ -5,11 +5,16 @@ between the estimates and the mean share of episodes without a collision (the la
 reward charges for collisions and for speed near hazards but pays nothing for arriving,
 so FQE in their units does not count a timeout as a failure).
 
-    python3 tools/ope_rank.py NAME=OPE.json,EVAL.json [NAME=OPE.json,EVAL.json ...]
+    python3 tools/ope_rank.py [--returns RETURNS.json] NAME=OPE.json,EVAL.json ...
 
 Prints one line per policy (estimate, its 95 % interval, mean success and collision
 rate over the eval's settings) and both correlations over all of them (tied values
-share their mean rank).
+share their mean rank). With --returns (`tools/episode_returns.py --by-driver --json`
+of the policies' recorded test episodes, `harl-train eval --record`, labelled as the
+policies' training logs were; NAME the driver there, the policy directory's name): each
+policy's mean discounted return in the test as well, the correlation of FQE's estimate
+with it (is FQE right about the return it estimates?) and of that return with success
+(do the labels pay for getting through?).
 """
 
 import json
@@ -40,8 +45,14 @@ def pearson(a, b):
 
 
 def main():
-    rows = []
-    for arg in sys.argv[1:]:
+    rows, args, returns = [], sys.argv[1:], None
+    if args[:1] == ["--returns"]:
+        if len(args) < 2:
+            sys.exit("ope_rank: --returns: expected a file")
+        with open(args[1]) as f:
+            returns = json.load(f)
+        args = args[2:]
+    for arg in args:
         name, _, files = arg.partition("=")
         ope_path, _, eval_path = files.partition(",")
         if not eval_path:
@@ -56,16 +67,25 @@ def main():
         rows.append((name, ope["estimate"], ope["low"], ope["high"], success, collision))
     if len(rows) < 3:
         sys.exit("ope_rank: expected at least three policies")
+    if returns is not None:
+        missing = [r[0] for r in rows if r[0] not in returns]
+        if missing:
+            sys.exit(f"ope_rank: --returns: no recorded episodes of {', '.join(missing)}")
     for name, est, lo, hi, success, collision in sorted(rows, key=lambda r: r[4]):
+        recorded = "" if returns is None else f"  test return {returns[name]['discounted']:8.3f}"
         print(
             f"{name:24s} FQE {est:8.3f} [{lo:8.3f}, {hi:8.3f}]  "
-            f"success {100 * success:5.1f} %  collision {100 * collision:5.1f} %"
+            f"success {100 * success:5.1f} %  collision {100 * collision:5.1f} %{recorded}"
         )
     fqe = ranks([r[1] for r in rows])
     rho = pearson(fqe, ranks([r[4] for r in rows]))
     print(f"Spearman rank correlation over {len(rows)} policies: {rho:.3f}")
     rho = pearson(fqe, ranks([-r[5] for r in rows]))
     print(f"against the share of episodes without a collision: {rho:.3f}")
+    if returns is not None:
+        test = ranks([returns[r[0]]["discounted"] for r in rows])
+        print(f"FQE against the test's discounted return: {pearson(fqe, test):.3f}")
+        print(f"the test's return against success: {pearson(test, ranks([r[4] for r in rows])):.3f}")
 
 
 if __name__ == "__main__":
