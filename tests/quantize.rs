@@ -5,7 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::util::{fixture, harl, label_ok, labels, messages, run_ok, scratch, stderr};
+use crate::util::{
+    assert_fails, fixture, harl, label_ok, labels, messages, run_ok, scratch, stderr,
+};
 
 fn model(name: &str) -> String {
     fixture(&format!("models/{name}"))
@@ -224,39 +226,24 @@ fn quantize_model_refuses_bad_inputs_with_one_line() {
         assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
         assert!(!out.exists(), "{files:?} left {o}");
     }
-    let run = harl(&[
-        "quantize",
-        "--model",
-        &model("unet_sim.onnx"),
-        "--calibrate",
-        sim.to_str().unwrap(),
-        "-o",
-        o,
-        "--percentile",
-        "20",
-    ]);
-    assert_eq!(run.status.code(), Some(2));
-    assert!(
-        stderr(&run).contains("expected a percentage above 50"),
-        "{}",
-        stderr(&run)
-    );
-    let run = harl(&[
-        "quantize",
-        "--model",
-        &model("unet_sim.onnx"),
-        "--calibrate",
-        sim.to_str().unwrap(),
-        "-o",
-        o,
-        "--threads",
-        "0",
-    ]);
-    assert_eq!(run.status.code(), Some(2), "{}", stderr(&run));
-    assert!(
-        stderr(&run).contains("--threads must be at least 1"),
-        "{}",
-        stderr(&run)
-    );
+    // Bad flags on good inputs: exit 2, nothing written.
+    let shipped = model("unet_sim.onnx");
+    for (flag, value, message) in [
+        ("--percentile", "20", "expected a percentage above 50"),
+        ("--threads", "0", "--threads must be at least 1"),
+    ] {
+        let run = harl(&[
+            "quantize",
+            "--model",
+            &shipped,
+            "--calibrate",
+            sim.to_str().unwrap(),
+            "-o",
+            o,
+            flag,
+            value,
+        ]);
+        assert_fails(&run, 2, message);
+    }
     assert!(!out.exists());
 }
