@@ -362,3 +362,103 @@ impl<W: Write + Seek> SimLog<W> {
         Ok(self.writer.into_inner())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::io::Cursor;
+
+    use super::*;
+    use crate::sim::{Occlusion, ScenarioOptions, Sim, Traffic, policy};
+
+    /// Episode `index` driven by the rule driver, written alone into a log from `base`.
+    fn episode(index: u64, base: u64) -> Vec<u8> {
+        let options = ScenarioOptions {
+            traffic: Traffic::Low,
+            occlusion: Occlusion::Full,
+        };
+        let (mut sim, mut obs) = Sim::start(options, 9, index);
+        let mut driver = policy::build(
+            crate::sim::PolicyKind::Rule,
+            &sim.info().layout,
+            sim.policy_rng(),
+        );
+        let mut log = SimLog::new(Cursor::new(Vec::new()), "episode").expect("log");
+        log.start_episode(base, sim.info(), "rule", sim.camera())
+            .expect("start");
+        loop {
+            log.observation(base, index as u32, &obs).expect("frame");
+            let action = driver.act(&obs);
+            log.control(base + obs.t_ns, action, "rule")
+                .expect("control");
+            if let Some(outcome) = obs.outcome {
+                let (frames, t) = (obs.frame + 1, obs.t_ns);
+                log.end_episode(
+                    base + t,
+                    sim.info(),
+                    "rule",
+                    frames,
+                    t as f64 / 1e9,
+                    outcome,
+                    sim.stats(),
+                )
+                .expect("end");
+                break;
+            }
+            obs = sim.step(action);
+        }
+        log.finish(BTreeMap::new()).expect("finish").into_inner()
+    }
+
+    fn messages(log: &[u8]) -> Vec<(String, u64, Vec<u8>)> {
+        mcap::MessageStream::new(log)
+            .expect("a log")
+            .map(|m| {
+                let m = m.expect("a message");
+                (m.channel.topic.clone(), m.log_time, m.data.into_owned())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn appended_episodes_keep_every_message_in_their_order() {
+        let (a, b) = (episode(0, START_NS), episode(1, START_NS + 70_000_000_000));
+        let mut log = SimLog::new(Cursor::new(Vec::new()), "joined").expect("log");
+        log.append(&a).expect("append");
+        log.append(&b).expect("append");
+        let joined = log.finish(BTreeMap::new()).expect("finish").into_inner();
+        let mut want = messages(&a);
+        let first = want.len();
+        want.extend(messages(&b));
+        assert!(
+            first > 100 && want.len() > first + 100,
+            "{first} {}",
+            want.len()
+        );
+        assert_eq!(messages(&joined), want);
+    }
+
+    #[test]
+    fn a_log_of_other_topics_is_refused() {
+        let mut other = mcap::Writer::new(Cursor::new(Vec::new())).expect("writer");
+        let channel = other
+            .add_channel(0, "/elsewhere", "json", &BTreeMap::new())
+            .expect("channel");
+        let header = MessageHeader {
+            channel_id: channel,
+            sequence: 1,
+            log_time: START_NS,
+            publish_time: START_NS,
+        };
+        other
+            .write_to_known_channel(&header, b"{}")
+            .expect("message");
+        other.finish().expect("finish");
+        let bytes = other.into_inner().into_inner();
+        let mut log = SimLog::new(Cursor::new(Vec::new()), "joined.mcap").expect("log");
+        let err = log.append(&bytes).expect_err("another topic").to_string();
+        assert!(
+            err.contains("joined.mcap") && err.contains("/elsewhere"),
+            "{err}"
+        );
+    }
+}
