@@ -624,14 +624,7 @@ fn pixel_pass(
                 camera = Some(c.decoder(Role::Camera, config, &file)?);
             }
             Record::Channel(c) if semantic_topics.contains(&c.topic) && semantic.is_none() => {
-                semantic = ChannelDecoder::new(
-                    Role::Semantic,
-                    &c.topic,
-                    &c.encoding,
-                    c.schema.as_ref(),
-                    config,
-                )
-                .ok();
+                semantic = c.decoder(Role::Semantic, config, &file).ok();
             }
             Record::Message(c, t, data) if c.topic == camera_topic => {
                 let sampled = want_sample.get(&t);

@@ -366,8 +366,8 @@ struct Lane {
     index: u64,
     kept: std::collections::VecDeque<Kept>,
     unsafe_frames: u32,
-    /// The episode's own log and the log_time of its start, with `--record`.
-    record: Option<(SimLog<Cursor<Vec<u8>>>, u64)>,
+    /// The episode's own log, with `--record`.
+    record: Option<EpisodeLog>,
 }
 
 impl Lane {
@@ -447,6 +447,12 @@ impl Lane {
 /// that an episode's times are known when it starts, whichever lane runs it.
 const RECORD_GAP_NS: u64 = 2_000_000_000;
 
+/// One episode being recorded: its own log in memory and the log_time of its start.
+struct EpisodeLog {
+    log: SimLog<Cursor<Vec<u8>>>,
+    base: u64,
+}
+
 /// The file `--record` writes: the test's episodes as one simulator log (module doc).
 pub struct Recorder {
     log: SimLog<BufWriter<std::fs::File>>,
@@ -483,15 +489,63 @@ impl Recorder {
         })
     }
 
-    /// The log_time at which episode `index` of the current setting starts.
-    fn base(&self, index: u64, timeout_s: f64) -> u64 {
-        let slot = (timeout_s * 1e9).ceil() as u64 + RECORD_GAP_NS;
-        START_NS + (self.before + index) * slot
+    /// The log of the episode `sim` starts, episode `index` of the current setting,
+    /// from the log_time its place in the file gives it.
+    fn start(&self, sim: &Sim, index: u64) -> Result<EpisodeLog, String> {
+        let slot = (sim.info().layout.timeout_s * 1e9).ceil() as u64 + RECORD_GAP_NS;
+        let base = START_NS + (self.before + index) * slot;
+        let mut log =
+            SimLog::new(Cursor::new(Vec::new()), &self.name).map_err(|e| e.to_string())?;
+        log.start_episode(base, sim.info(), &self.driver, sim.camera())
+            .map_err(|e| e.to_string())?;
+        Ok(EpisodeLog { log, base })
     }
 
-    /// Takes episode `index` of the current setting, the bytes of its own finished log,
-    /// and writes every episode that no earlier one still holds back.
-    fn finished(&mut self, index: u64, log: Vec<u8>) -> Result<(), String> {
+    /// Records the frame `obs` of episode `index` and the action taken on it.
+    fn frame(
+        &self,
+        episode: &mut EpisodeLog,
+        index: u64,
+        obs: &harl::sim::Observation,
+        action: f64,
+    ) -> Result<(), String> {
+        let base = episode.base;
+        episode
+            .log
+            .observation(base, index as u32, obs)
+            .and_then(|()| episode.log.control(base + obs.t_ns, action, &self.driver))
+            .map_err(|e| e.to_string())
+    }
+
+    /// Ends episode `index` of the current setting on `obs`, the frame it ended on
+    /// (recorded without an action), and writes every episode that no earlier one
+    /// still holds back.
+    fn end(
+        &mut self,
+        mut episode: EpisodeLog,
+        index: u64,
+        sim: &Sim,
+        obs: &harl::sim::Observation,
+        outcome: Outcome,
+    ) -> Result<(), String> {
+        let base = episode.base;
+        let log = episode
+            .log
+            .observation(base, index as u32, obs)
+            .and_then(|()| {
+                episode.log.end_episode(
+                    base + obs.t_ns,
+                    sim.info(),
+                    &self.driver,
+                    obs.frame + 1,
+                    obs.t_ns as f64 / 1e9,
+                    outcome,
+                    sim.stats(),
+                )
+            })
+            .and_then(|()| episode.log.finish(BTreeMap::new()))
+            .map_err(|e| e.to_string())?
+            .into_inner();
         self.pending.insert(index, log);
         while let Some(log) = self.pending.remove(&self.next) {
             self.log.append(&log).map_err(|e| e.to_string())?;
@@ -641,17 +695,7 @@ pub fn run_driver(
     let mut stops = Vec::new();
     let start = |i: u64, record: Option<&Recorder>| -> Result<Lane, String> {
         let (sim, obs) = Sim::start(options, seed, i);
-        let record = match record {
-            Some(r) => {
-                let base = r.base(i, sim.info().layout.timeout_s);
-                let mut log =
-                    SimLog::new(Cursor::new(Vec::new()), &r.name).map_err(|e| e.to_string())?;
-                log.start_episode(base, sim.info(), &r.driver, sim.camera())
-                    .map_err(|e| e.to_string())?;
-                Some((log, base))
-            }
-            None => None,
-        };
+        let record = record.map(|r| r.start(&sim, i)).transpose()?;
         Ok(Lane {
             sim,
             obs,
@@ -663,10 +707,6 @@ pub fn run_driver(
             record,
         })
     };
-    let driver_name = record
-        .as_ref()
-        .map(|r| r.driver.clone())
-        .unwrap_or_default();
     while next < episodes.min(width) {
         lanes.push(start(next, record.as_deref())?);
         next += 1;
@@ -702,34 +742,13 @@ pub fn run_driver(
         let mut done = Vec::new();
         for (i, lane) in lanes.iter_mut().enumerate() {
             lane.keep(actions[i], c_t[i], &risks[i]);
-            if let Some((log, base)) = &mut lane.record {
-                let episode = lane.index as u32;
-                log.observation(*base, episode, &lane.obs)
-                    .and_then(|()| log.control(*base + lane.obs.t_ns, actions[i], &driver_name))
-                    .map_err(|e| e.to_string())?;
+            if let (Some(episode), Some(r)) = (&mut lane.record, record.as_deref()) {
+                r.frame(episode, lane.index, &lane.obs, actions[i])?;
             }
             lane.obs = lane.sim.step(actions[i]);
             if let Some(outcome) = lane.obs.outcome {
-                if let (Some((mut log, base)), Some(r)) =
-                    (lane.record.take(), record.as_deref_mut())
-                {
-                    // The last frame has no action: the episode ended on it.
-                    let o = &lane.obs;
-                    log.observation(base, lane.index as u32, o)
-                        .and_then(|()| {
-                            log.end_episode(
-                                base + o.t_ns,
-                                lane.sim.info(),
-                                &driver_name,
-                                o.frame + 1,
-                                o.t_ns as f64 / 1e9,
-                                outcome,
-                                lane.sim.stats(),
-                            )
-                        })
-                        .and_then(|()| log.finish(BTreeMap::new()))
-                        .map_err(|e| e.to_string())
-                        .and_then(|bytes| r.finished(lane.index, bytes.into_inner()))?;
+                if let (Some(episode), Some(r)) = (lane.record.take(), record.as_deref_mut()) {
+                    r.end(episode, lane.index, &lane.sim, &lane.obs, outcome)?;
                 }
                 match outcome {
                     Outcome::Success => success += 1,
