@@ -23,6 +23,7 @@ pub mod history;
 pub mod inputs;
 pub mod malloc;
 pub mod nets;
+pub mod norm;
 pub mod onnx;
 pub mod ope;
 pub mod pretrain;

@@ -26,7 +26,7 @@
 //! still not found after 600 steps, README "Segmentation"). The decoder's convolutions
 //! carry batch norm (folded away on export, [`super::export`]).
 
-use crate::conv;
+use crate::{conv, norm};
 use burn::module::{Module, ModuleMapper, Param};
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
@@ -132,8 +132,9 @@ impl ConvBn {
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.bn.forward(conv::forward(&self.conv, x))
+    /// The convolution, the batch norm and, when `relu`, a ReLU.
+    fn forward(&self, x: Tensor<4>, relu: bool) -> Tensor<4> {
+        norm::forward(&self.bn, conv::forward(&self.conv, x), relu)
     }
 }
 
@@ -159,10 +160,10 @@ impl Basic {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = relu(self.c1.forward(x.clone()));
-        let h = self.c2.forward(h);
+        let h = self.c1.forward(x.clone(), true);
+        let h = self.c2.forward(h, false);
         let skip = match &self.down {
-            Some(d) => d.forward(x),
+            Some(d) => d.forward(x, false),
             None => x,
         };
         relu(h + skip)
@@ -256,7 +257,7 @@ impl Unet {
     /// Logits [B, K, S, S] of frames [B, 1, S, S].
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let frame = self.takes_frame().then(|| x.clone());
-        let f1 = relu(self.stem.forward(x));
+        let f1 = self.stem.forward(x, true);
         let mut h = max_pool2d(
             f1.clone(),
             MaxPoolOptions::new([3, 3])
@@ -285,8 +286,8 @@ impl Unet {
             if let Some(s) = skip {
                 y = Tensor::cat(vec![y, s], 1);
             }
-            y = relu(up.c1.forward(y));
-            y = relu(up.c2.forward(y));
+            y = up.c1.forward(y, true);
+            y = up.c2.forward(y, true);
         }
         conv::forward(&self.head, y)
     }
