@@ -285,6 +285,92 @@ fn harl_train(args: &[&str]) -> (i32, String) {
     )
 }
 
+/// Ctrl-C and SIGTERM stop the binary after the step it is in: exit 130, one line
+/// saying where, the checkpoint holds that step and no model is written; `--resume`
+/// then finishes the run.
+#[cfg(unix)]
+#[test]
+fn a_signal_stops_the_binary_after_a_checkpoint_and_resume_finishes() {
+    let f = fixture();
+    let sim = f.sim.display().to_string();
+    for signal in ["INT", "TERM"] {
+        let out = f.dir.join(format!("signal-{signal}/unet.onnx"));
+        let o = out.display().to_string();
+        let common = [
+            "segment",
+            "--data",
+            &sim,
+            "--out",
+            &o,
+            "--width",
+            "0.125",
+            "--crop",
+            "64",
+            "--batch-size",
+            "2",
+            "--val-frames",
+            "1",
+            "--val-every",
+            "1000000",
+            "--checkpoint-every",
+            "1000000",
+        ];
+        let mut child = Command::new(env!("CARGO_BIN_EXE_harl-train"))
+            .args(common)
+            .args(["--steps", "1000000"])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("start harl-train");
+        // Wait for the first loss line (step 25): training is under way.
+        let lines = out.with_extension("train").join("metrics.jsonl");
+        let started = std::time::Instant::now();
+        while !std::fs::read_to_string(&lines).is_ok_and(|t| t.contains("\"loss\"")) {
+            assert!(
+                started.elapsed().as_secs() < 300,
+                "{signal}: no loss line in 300 s"
+            );
+            assert!(
+                child.try_wait().expect("poll").is_none(),
+                "{signal}: exited early"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let killed = Command::new("kill")
+            .args([format!("-{signal}"), child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(killed.success());
+        let done = child.wait_with_output().expect("wait");
+        let err = String::from_utf8_lossy(&done.stderr);
+        assert_eq!(done.status.code(), Some(130), "{signal}: {err}");
+        let last = err.lines().last().unwrap_or_default();
+        assert!(
+            last.starts_with("harl-train: error: interrupted after step ")
+                && last.ends_with("--resume continues"),
+            "{signal}: {err}"
+        );
+        let step: u64 = last["harl-train: error: interrupted after step ".len()..]
+            .split(';')
+            .next()
+            .and_then(|n| n.parse().ok())
+            .expect("the step");
+        assert!(step >= 25, "{signal}: stopped at step {step}");
+        let state: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.with_extension("train").join("checkpoint/state.json"))
+                .expect("checkpoint"),
+        )
+        .expect("json");
+        assert_eq!(state["step"], step, "{signal}: the checkpoint's step");
+        assert!(!out.exists(), "{signal}: no model from a stopped run");
+        let more = (step + 2).to_string();
+        let mut args = common.to_vec();
+        args.extend(["--steps", &more, "--resume"]);
+        let (code, err) = harl_train(&args);
+        assert_eq!(code, 0, "{signal}: resume: {err}");
+        assert!(out.exists(), "{signal}: the resumed run writes the model");
+    }
+}
+
 #[test]
 fn bad_input_gets_one_line_and_the_documented_status() {
     let f = fixture();

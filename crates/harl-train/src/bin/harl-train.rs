@@ -2,6 +2,7 @@
 //! errors to exit statuses (0 ok, 1 the run's own files, 2 usage, 3 bad input).
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use clap::{Parser, Subcommand, ValueEnum};
 use harl::sim::{Occlusion, Traffic};
@@ -397,11 +398,75 @@ fn dataset_options(gap_s: f64) -> Result<DatasetOptions, Failure> {
     })
 }
 
+/// Set by the first Ctrl-C (or SIGTERM) once [`stop_on_signal`] has run: `fit` and
+/// `segment` stop after the step they are in, write their checkpoint and exit 130. A
+/// second signal quits at once.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+/// Listens for Ctrl-C and SIGTERM on a thread of its own (a one-thread tokio runtime).
+fn stop_on_signal() {
+    let spawned = std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(|| {
+            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            else {
+                return;
+            };
+            rt.block_on(async {
+                #[cfg(unix)]
+                let Ok(mut term) =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                else {
+                    return;
+                };
+                let next = async {
+                    #[cfg(unix)]
+                    tokio::select! {
+                        r = tokio::signal::ctrl_c() => r.is_ok(),
+                        r = term.recv() => r.is_some(),
+                    }
+                    #[cfg(not(unix))]
+                    tokio::signal::ctrl_c().await.is_ok()
+                };
+                if !next.await {
+                    return;
+                }
+                STOP.store(true, Ordering::SeqCst);
+                eprintln!(
+                    "\nharl-train: stopping after this step with a checkpoint (again to quit now)"
+                );
+                #[cfg(unix)]
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {},
+                    _ = term.recv() => {},
+                }
+                #[cfg(not(unix))]
+                let _ = tokio::signal::ctrl_c().await;
+                std::process::exit(130);
+            });
+        });
+    if let Err(e) = spawned {
+        eprintln!("harl-train: warning: Ctrl-C will not checkpoint: {e}");
+    }
+}
+
+/// `Break` once a stop was asked for.
+fn go_on() -> std::ops::ControlFlow<()> {
+    if STOP.load(Ordering::SeqCst) {
+        std::ops::ControlFlow::Break(())
+    } else {
+        std::ops::ControlFlow::Continue(())
+    }
+}
+
 fn segment_cmd(
     data: &[PathBuf],
     config: Option<&Path>,
     options: &SegmentOptions,
 ) -> Result<(), Failure> {
+    stop_on_signal();
     let config = match config {
         Some(path) => harl::Config::from_file(path).map_err(|e| (e.to_string(), 2))?,
         None => harl::Config::default(),
@@ -420,7 +485,7 @@ fn segment_cmd(
             }
             Progress::Validating => bar.set_message("validating"),
         }
-        std::ops::ControlFlow::Continue(())
+        go_on()
     })
     .map_err(|e| (e.to_string(), e.exit_code()))?;
     bar.finish_and_clear();
@@ -527,6 +592,7 @@ fn fit_cmd(
     cache: Option<PathBuf>,
     gap_s: f64,
 ) -> Result<(), Failure> {
+    stop_on_signal();
     options.validate().map_err(|e| (e, 2))?;
     let dataset = dataset_options(gap_s)?;
     let prepared = prepare(data, encoder, inputs, cache, &dataset)?;
@@ -534,7 +600,7 @@ fn fit_cmd(
     bar.set_message(options.algo.name());
     let summary = fit::fit(options, &prepared, &mut |s| {
         bar.set_position(s);
-        std::ops::ControlFlow::Continue(())
+        go_on()
     })
     .map_err(|e| (e.to_string(), e.exit_code()))?;
     bar.finish_and_clear();
