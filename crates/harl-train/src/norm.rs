@@ -295,6 +295,9 @@ fn try_train(bn: &BatchNorm, x: &Tensor<4>, relu: bool) -> Option<Tensor<4>> {
         return None;
     }
     let [n, c, h, w] = x.dims();
+    if n * c * h * w == 0 {
+        return None;
+    }
     let xa = x.clone().try_into_primitive::<Ad>().ok()?;
     let ga = bn.gamma.val().try_into_primitive::<Ad>().ok()?;
     let ba = bn.beta.val().try_into_primitive::<Ad>().ok()?;
