@@ -422,13 +422,14 @@ fn sum(mut a: Vec<f32>, b: Vec<f32>) -> Vec<f32> {
     a
 }
 
-fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, Shape::new(shape)))
+/// A CPU tensor of `shape` holding `values`.
+pub(crate) fn tensor(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, Shape::from(shape.to_vec())))
 }
 
 /// The tensor's floats in row-major order (a view of a larger buffer, as a slice of the
 /// batch is, starts at its own offset).
-fn floats(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+pub(crate) fn floats(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     match t.as_slice::<f32>() {
         Some(s) => std::borrow::Cow::Borrowed(s),
         None => {
@@ -440,19 +441,27 @@ fn floats(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
 
 #[cfg(test)]
 thread_local! {
-    /// Kernel runs on this thread (forward and backward), for the tests.
+    /// Runs of harl-train's kernels on this thread (this module's and
+    /// [`crate::norm`]'s, forward and backward), for the tests.
     static RUNS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
-fn count() {
+/// Counts a kernel run (in tests).
+pub(crate) fn count() {
     #[cfg(test)]
     RUNS.with(|r| r.set(r.get() + 1));
+}
+
+/// Kernel runs on this thread so far.
+#[cfg(test)]
+pub(crate) fn runs() -> usize {
+    RUNS.with(|r| r.get())
 }
 
 fn flex_forward(g: &Geometry, x: &FlexTensor, w: &FlexTensor) -> FlexTensor {
     count();
     let y = forward_f32(g, &floats(x), &floats(w));
-    tensor(y, [g.n, g.o, g.oh, g.ow])
+    tensor(y, &[g.n, g.o, g.oh, g.ow])
 }
 
 #[derive(Debug)]
@@ -475,10 +484,10 @@ impl Backward<Flex, 2> for ConvBackward {
             node_w.is_some(),
         );
         if let (Some(node), Some(dx)) = (node_x, dx) {
-            grads.register::<Flex>(node.id, tensor(dx, [g.n, g.c, g.h, g.w]));
+            grads.register::<Flex>(node.id, tensor(dx, &[g.n, g.c, g.h, g.w]));
         }
         if let (Some(node), Some(dw)) = (node_w, dw) {
-            grads.register::<Flex>(node.id, tensor(dw, [g.o, g.c, g.kh, g.kw]));
+            grads.register::<Flex>(node.id, tensor(dw, &[g.o, g.c, g.kh, g.kw]));
         }
     }
 }
@@ -559,19 +568,25 @@ pub fn forward(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::Device;
     use harl::sim::rng::Rng;
 
-    fn random(rng: &mut Rng, shape: [usize; 4], device: &Device) -> Tensor<4> {
+    /// A tensor of values uniform in [-1, 1).
+    pub(crate) fn random<const D: usize>(
+        rng: &mut Rng,
+        shape: [usize; D],
+        device: &Device,
+    ) -> Tensor<D> {
         let n = shape.iter().product();
         let v: Vec<f32> = (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect();
         Tensor::from_data(TensorData::new(v, shape), device)
     }
 
-    fn close(a: Tensor<4>, b: Tensor<4>, what: &str) {
+    /// Every element within 1e-4 of the largest magnitude in `b`.
+    pub(crate) fn close<const D: usize>(a: Tensor<D>, b: Tensor<D>, what: &str) {
         let a = a.into_data().try_to_vec::<f32>().unwrap();
         let b = b.into_data().try_to_vec::<f32>().unwrap();
         assert_eq!(a.len(), b.len(), "{what}");
@@ -613,23 +628,15 @@ mod tests {
                 .init(&device);
             let x = random(&mut rng, [n, c, h, w], &device).require_grad();
             let y_ref = conv.forward(x.clone());
-            let before = RUNS.with(|r| r.get());
+            let before = runs();
             let y = forward(&conv, x.clone());
-            assert_eq!(
-                RUNS.with(|r| r.get()),
-                before + 1,
-                "{what}: this module's forward"
-            );
+            assert_eq!(runs(), before + 1, "{what}: this module's forward");
             close(y.clone(), y_ref.clone(), &format!("{what}: values"));
             // A loss that weighs every output differently.
             let weights = random(&mut rng, y.dims(), &device);
             let g_ref = (y_ref * weights.clone()).sum().backward();
             let g = (y * weights).sum().backward();
-            assert_eq!(
-                RUNS.with(|r| r.get()),
-                before + 2,
-                "{what}: this module's backward"
-            );
+            assert_eq!(runs(), before + 2, "{what}: this module's backward");
             let dx = x.grad(&g).expect("input gradient");
             let dx_ref = x.grad(&g_ref).expect("input gradient");
             close(dx, dx_ref, &format!("{what}: input gradient"));
@@ -669,8 +676,8 @@ mod tests {
             .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
             .init(&device);
         let x = random(&mut rng, [2, 3, 13, 12], &device);
-        let before = RUNS.with(|r| r.get());
+        let before = runs();
         close(forward(&conv, x.clone()), conv.forward(x), "plain");
-        assert_eq!(RUNS.with(|r| r.get()), before + 1);
+        assert_eq!(runs(), before + 1);
     }
 }

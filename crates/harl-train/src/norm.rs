@@ -23,15 +23,17 @@
 //! to burn's own batch norm and ReLU, as does every layer when `HARL_TRAIN_NORM=burn` is
 //! set (for comparing the two in one run).
 
+use crate::conv::{count, floats, tensor};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex};
+use burn::module::RunningState;
 use burn::nn::BatchNorm;
 use burn::tensor::activation::relu;
-use burn::tensor::{DType, Shape, Tensor, TensorData};
+use burn::tensor::{DType, Tensor, TensorData};
 use rayon::prelude::*;
 use std::borrow::Cow;
 use std::sync::OnceLock;
@@ -206,20 +208,6 @@ fn backward_f32(
     )
 }
 
-fn floats(t: &FlexTensor) -> Cow<'_, [f32]> {
-    match t.as_slice::<f32>() {
-        Some(s) => Cow::Borrowed(s),
-        None => {
-            let c = t.to_contiguous();
-            Cow::Owned(c.as_slice::<f32>().expect("contiguous floats").to_vec())
-        }
-    }
-}
-
-fn tensor(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, Shape::from(shape.to_vec())))
-}
-
 #[derive(Debug, Clone)]
 struct State {
     x: FlexTensor,
@@ -262,17 +250,6 @@ impl Backward<Flex, 3> for NormBackward {
             grads.register::<Flex>(node.id, tensor(dbeta, &[d.c]));
         }
     }
-}
-
-#[cfg(test)]
-thread_local! {
-    /// Kernel runs on this thread (forward and backward), for the tests.
-    static RUNS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
-}
-
-fn count() {
-    #[cfg(test)]
-    RUNS.with(|r| r.set(r.get() + 1));
 }
 
 /// burn's own batch norm everywhere (`HARL_TRAIN_NORM=burn`).
@@ -332,22 +309,14 @@ fn try_train(bn: &BatchNorm, x: &Tensor<4>, relu: bool) -> Option<Tensor<4>> {
     };
     // The running statistics, as burn's batch norm updates them.
     let device = x.device();
-    let plain = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [c]), &device);
     let m = bn.momentum;
-    let mean = bn
-        .running_mean
-        .value_sync()
-        .to_device(&device)
-        .mul_scalar(1.0 - m)
-        .add(plain(&st.mean).mul_scalar(m));
-    let var = bn
-        .running_var
-        .value_sync()
-        .to_device(&device)
-        .mul_scalar(1.0 - m)
-        .add(plain(&st.var).mul_scalar(m));
-    bn.running_mean.update(mean.detach());
-    bn.running_var.update(var.detach());
+    let blend = |state: &RunningState<Tensor<1>>, batch: &[f32]| {
+        let batch = Tensor::<1>::from_data(TensorData::new(batch.to_vec(), [c]), &device);
+        let old = state.value_sync().to_device(&device);
+        state.update(old.mul_scalar(1.0 - m).add(batch.mul_scalar(m)).detach());
+    };
+    blend(&bn.running_mean, &st.mean);
+    blend(&bn.running_var, &st.var);
     Some(Tensor::from_primitive::<Ad>(out))
 }
 
@@ -366,29 +335,11 @@ pub fn forward(bn: &BatchNorm, x: Tensor<4>, relu_after: bool) -> Tensor<4> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::conv::tests::{close, random};
     use burn::module::Module;
     use burn::nn::BatchNormConfig;
     use burn::tensor::Device;
     use harl::sim::rng::Rng;
-
-    fn random<const D: usize>(rng: &mut Rng, shape: [usize; D], device: &Device) -> Tensor<D> {
-        let n = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| rng.range(-1.0, 2.0) as f32).collect();
-        Tensor::from_data(TensorData::new(v, shape), device)
-    }
-
-    fn close<const D: usize>(a: Tensor<D>, b: Tensor<D>, what: &str) {
-        let a = a.into_data().try_to_vec::<f32>().unwrap();
-        let b = b.into_data().try_to_vec::<f32>().unwrap();
-        assert_eq!(a.len(), b.len(), "{what}");
-        let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        for (i, (x, y)) in a.iter().zip(&b).enumerate() {
-            assert!(
-                (x - y).abs() <= 1e-4 * scale,
-                "{what}: element {i}: {x} against {y}"
-            );
-        }
-    }
 
     /// Values, the three gradients and the running statistics agree with burn's batch
     /// norm (and ReLU) in training, over odd shapes, one image and several, with and
@@ -413,19 +364,22 @@ mod tests {
                 .beta
                 .map(|_| random(&mut rng, [c], &device).require_grad());
             let reference = bn.clone().fork(&device);
-            let x = random(&mut rng, [n, c, h, w], &device).require_grad();
+            // Off zero, so the centring counts.
+            let x = random(&mut rng, [n, c, h, w], &device)
+                .add_scalar(0.5)
+                .require_grad();
             let y_ref = {
                 let y = reference.forward(x.clone());
                 if with_relu { relu(y) } else { y }
             };
-            let before = RUNS.with(|r| r.get());
+            let before = crate::conv::runs();
             let y = forward(&bn, x.clone(), with_relu);
             close(y.clone(), y_ref.clone(), &format!("{what}: values"));
             let weights = random(&mut rng, y.dims(), &device);
             let g_ref = (y_ref * weights.clone()).sum().backward();
             let g = (y * weights).sum().backward();
             assert_eq!(
-                RUNS.with(|r| r.get()),
+                crate::conv::runs(),
                 before + 2,
                 "{what}: this module's forward and backward"
             );
