@@ -729,6 +729,7 @@ pub fn fit(
                 out.join("config.toml").display()
             )));
         }
+        recover_checkpoint(&ckpt)?;
         let sp = ckpt.join("state.json");
         let text = std::fs::read(&sp)
             .map_err(|e| FitError::Usage(format!("{}: cannot resume: {e}", sp.display())))?;
@@ -902,18 +903,72 @@ fn truncate_lines(path: &Path, lines: u64) -> Result<(), FitError> {
 }
 
 fn save_checkpoint(algo: &dyn Algorithm, state: &State, dir: &Path) -> Result<(), FitError> {
-    let tmp = dir.with_extension("tmp");
+    let tmp = fresh_checkpoint(dir)?;
+    algo.save(&tmp).map_err(FitError::Io)?;
+    let json = serde_json::to_vec_pretty(state).map_err(|e| FitError::Io(e.to_string()))?;
+    commit_checkpoint(&tmp, &json, dir)
+}
+
+/// The three names of a checkpoint directory `dir`: itself, the next one being written
+/// (`.tmp`) and the one it replaces (`.old`).
+fn checkpoint_names(dir: &Path) -> (PathBuf, PathBuf) {
+    (dir.with_extension("tmp"), dir.with_extension("old"))
+}
+
+/// An empty directory to write the next checkpoint of `dir` into.
+pub(crate) fn fresh_checkpoint(dir: &Path) -> Result<PathBuf, FitError> {
+    let (tmp, _) = checkpoint_names(dir);
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
     }
     std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
-    algo.save(&tmp).map_err(FitError::Io)?;
-    let json = serde_json::to_vec_pretty(state).map_err(|e| FitError::Io(e.to_string()))?;
-    std::fs::write(tmp.join("state.json"), json).map_err(io_err(&tmp))?;
+    Ok(tmp)
+}
+
+/// Finishes the checkpoint written into `tmp` with its `state.json` (written last,
+/// through a rename, so a directory with one is whole) and puts it in place of `dir`
+/// by renames alone: `dir` to `.old`, `tmp` to `dir`, then `.old` removed. A process
+/// killed at any point leaves a whole checkpoint under one of the names, and
+/// [`recover_checkpoint`] finds it.
+pub(crate) fn commit_checkpoint(tmp: &Path, state_json: &[u8], dir: &Path) -> Result<(), FitError> {
+    write_atomic(&tmp.join("state.json"), state_json)?;
+    let (_, old) = checkpoint_names(dir);
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(io_err(dir))?;
+    }
+    std::fs::rename(tmp, dir).map_err(io_err(dir))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    }
+    Ok(())
+}
+
+/// Puts back the newest whole checkpoint of `dir` when a killed run left it under the
+/// name `.tmp` or `.old` (between the renames of [`commit_checkpoint`]). Whether `dir`
+/// then holds one: its `state.json`.
+pub(crate) fn recover_checkpoint(dir: &Path) -> Result<bool, FitError> {
+    let whole = |d: &Path| d.join("state.json").exists();
+    if whole(dir) {
+        return Ok(true);
+    }
+    let (tmp, old) = checkpoint_names(dir);
+    let Some(found) = [&tmp, &old].into_iter().find(|d| whole(d)) else {
+        return Ok(false);
+    };
     if dir.exists() {
         std::fs::remove_dir_all(dir).map_err(io_err(dir))?;
     }
-    std::fs::rename(&tmp, dir).map_err(io_err(dir))
+    std::fs::rename(found, dir).map_err(io_err(dir))?;
+    // What is left under the other name is older or partial.
+    for rest in [&tmp, &old] {
+        if rest.exists() {
+            std::fs::remove_dir_all(rest).map_err(io_err(rest))?;
+        }
+    }
+    Ok(true)
 }
 
 fn copy_encoder(from: &Path, to: &Path) -> Result<(), FitError> {
@@ -939,6 +994,43 @@ fn save_policy(actor: &crate::nets::Actor, path: &Path) -> Result<(), FitError> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run killed between the renames of a checkpoint keeps a whole one: under
+    /// `.tmp` (the newer) or `.old`, and recovery puts it back; a half-written `.tmp`
+    /// (no state.json) is never taken.
+    #[test]
+    fn a_checkpoint_survives_a_kill_at_any_point_of_its_commit() {
+        let root = std::env::temp_dir().join(format!("harl-ckpt-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let dir = root.join("checkpoint");
+        let write = |step: u32| {
+            let tmp = fresh_checkpoint(&dir).unwrap();
+            std::fs::write(tmp.join("weights"), step.to_string()).unwrap();
+            commit_checkpoint(&tmp, step.to_string().as_bytes(), &dir).unwrap();
+        };
+        let step = || std::fs::read_to_string(dir.join("state.json")).unwrap();
+        write(1);
+        write(2);
+        assert_eq!(step(), "2");
+        assert!(!dir.with_extension("old").exists() && !dir.with_extension("tmp").exists());
+        // Killed after `dir` went to `.old` and before `.tmp` came in: the newer wins.
+        let tmp = fresh_checkpoint(&dir).unwrap();
+        std::fs::write(tmp.join("state.json"), "3").unwrap();
+        std::fs::rename(&dir, dir.with_extension("old")).unwrap();
+        assert!(recover_checkpoint(&dir).unwrap());
+        assert_eq!(step(), "3");
+        assert!(!dir.with_extension("old").exists(), "the older one is gone");
+        // Killed while writing `.tmp` with `dir` moved away: `.old` is the whole one.
+        std::fs::rename(&dir, dir.with_extension("old")).unwrap();
+        let tmp = fresh_checkpoint(&dir).unwrap();
+        std::fs::write(tmp.join("weights"), "4").unwrap();
+        assert!(recover_checkpoint(&dir).unwrap());
+        assert_eq!(step(), "3");
+        // Nothing whole anywhere.
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(!recover_checkpoint(&dir).unwrap());
+        let _ = std::fs::remove_dir_all(&root);
+    }
 
     #[test]
     fn split_is_seeded_and_keeps_both_sides() {

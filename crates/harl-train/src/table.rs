@@ -228,7 +228,7 @@ pub fn run(
             let dir = run_dir(&options.out, algo, labels);
             let what = format!("{} ({})", algo.name(), labels.name());
             if !dir.join("summary.json").exists() {
-                let resume = dir.join("checkpoint").join("state.json").exists();
+                let resume = crate::fit::recover_checkpoint(&dir.join("checkpoint"))?;
                 if !resume && dir.exists() {
                     // Cut short before its first checkpoint: nothing to keep.
                     std::fs::remove_dir_all(&dir).map_err(io(&dir))?;

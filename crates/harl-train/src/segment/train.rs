@@ -33,7 +33,9 @@ use super::unet::{Unet, UnetConfig};
 use super::{CLASS_NAMES, export};
 use crate::algo::{load_module, load_optimizer, save_module, save_optimizer};
 use crate::feed::Shuffled;
-use crate::fit::{FitError, split, write_atomic};
+use crate::fit::{
+    FitError, commit_checkpoint, fresh_checkpoint, recover_checkpoint, split, write_atomic,
+};
 
 /// What `harl-train segment` was asked.
 #[derive(Debug, Clone)]
@@ -446,7 +448,7 @@ fn run(
     let (out, dir) = (&options.out, options.run_dir());
     let ckpt = dir.join("checkpoint");
     if options.resume {
-        if !ckpt.join("state.json").exists() {
+        if !recover_checkpoint(&ckpt)? {
             return Err(FitError::Usage(format!(
                 "--resume: {} holds no checkpoint",
                 dir.display()
@@ -764,22 +766,14 @@ fn save_checkpoint(
     state: &State,
     dir: &Path,
 ) -> Result<(), FitError> {
-    let tmp = dir.with_extension("tmp");
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+    let tmp = fresh_checkpoint(dir)?;
     // From the inference copy: saving the autodiff module drops batch norm's running
     // statistics (burn 0.22); the inference copy keeps them and loads back into an
     // autodiff module whole.
     save_module(&model.valid(), &tmp.join("unet.bpk")).map_err(FitError::Io)?;
     save_optimizer(opt, &tmp.join("adam.bpk")).map_err(FitError::Io)?;
     let json = serde_json::to_vec_pretty(state).map_err(|e| FitError::Io(e.to_string()))?;
-    std::fs::write(tmp.join("state.json"), json).map_err(io_err(&tmp))?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(io_err(dir))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(io_err(dir))
+    commit_checkpoint(&tmp, &json, dir)
 }
 
 #[cfg(test)]
