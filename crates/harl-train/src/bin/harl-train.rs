@@ -1,5 +1,6 @@
 //! `harl-train`: offline RL on labelled logs. Parses flags, calls the library, maps
-//! errors to exit statuses (0 ok, 1 the run's own files, 2 usage, 3 bad input).
+//! errors to exit statuses (0 ok, 1 the run's own files, 2 usage, 3 bad input, 130
+//! stopped by Ctrl-C or SIGTERM after a checkpoint).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
