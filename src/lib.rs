@@ -53,6 +53,7 @@ pub mod risk;
 pub mod ros2_types;
 pub mod segment;
 pub mod serve;
+pub mod signal;
 pub mod sim;
 pub mod storage;
 pub mod synth;

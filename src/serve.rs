@@ -671,37 +671,14 @@ async fn config_toml(State(s): State<Arc<AppState>>) -> Response {
 /// Waits for SIGTERM or SIGINT.
 async fn shutdown_signal() {
     #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match (
-            signal(SignalKind::terminate()),
-            signal(SignalKind::interrupt()),
-        ) {
-            (Ok(mut term), Ok(mut int)) => {
-                let term = std::pin::pin!(term.recv());
-                let int = std::pin::pin!(int.recv());
-                EitherFirst(term, int).await;
-            }
-            _ => std::future::pending::<()>().await,
+    match crate::signal::Signals::new() {
+        Ok(mut signals) => {
+            signals.next().await;
         }
+        Err(_) => std::future::pending::<()>().await,
     }
     #[cfg(not(unix))]
     std::future::pending::<()>().await;
-}
-
-/// Resolves when either of two futures does.
-struct EitherFirst<A, B>(A, B);
-
-impl<A: std::future::Future + Unpin, B: std::future::Future + Unpin> std::future::Future
-    for EitherFirst<A, B>
-{
-    type Output = ();
-    fn poll(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<()> {
-        if Pin::new(&mut self.0).poll(cx).is_ready() || Pin::new(&mut self.1).poll(cx).is_ready() {
-            return Poll::Ready(());
-        }
-        Poll::Pending
-    }
 }
 
 /// Runs the server until SIGTERM / SIGINT and the drain.

@@ -1052,31 +1052,15 @@ fn batch(args: BatchArgs) -> Result<(), Failure> {
 /// upload) and exit 75, so the engine retries the index and the rerun redoes only what
 /// is not done.
 fn stop_on_signal() {
-    let _ = std::thread::Builder::new()
-        .name("harl-signal".into())
-        .spawn(|| {
-            let Ok(rt) = tokio::runtime::Builder::new_current_thread().enable_all().build() else {
-                return;
-            };
-            rt.block_on(async {
-                let Ok(mut term) =
-                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                else {
-                    return;
-                };
-                tokio::select! {
-                    _ = term.recv() => {}
-                    _ = tokio::signal::ctrl_c() => {}
-                }
-            });
-            harl::batch::cancel_in_flight();
-            // Not eprintln!: stderr may be a pipe whose reader is gone (a killed worker).
-            let _ = writeln!(
-                std::io::stderr(),
-                "harl: error: batch: stopped by a signal; the items in flight left nothing, rerun the shard"
-            );
-            std::process::exit(ErrorKind::Transient.exit_code());
-        });
+    let _ = harl::signal::watch("harl-signal", |_| {
+        harl::batch::cancel_in_flight();
+        // Not eprintln!: stderr may be a pipe whose reader is gone (a killed worker).
+        let _ = writeln!(
+            std::io::stderr(),
+            "harl: error: batch: stopped by a signal; the items in flight left nothing, rerun the shard"
+        );
+        std::process::exit(ErrorKind::Transient.exit_code());
+    });
 }
 
 fn report(args: ReportArgs) -> Result<(), Error> {

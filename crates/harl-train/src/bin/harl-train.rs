@@ -404,51 +404,16 @@ fn dataset_options(gap_s: f64) -> Result<DatasetOptions, Failure> {
 /// second signal quits at once.
 static STOP: AtomicBool = AtomicBool::new(false);
 
-/// Listens for Ctrl-C and SIGTERM on a thread of its own (a one-thread tokio runtime).
+/// Listens for Ctrl-C and SIGTERM on a thread of its own.
 fn stop_on_signal() {
-    let spawned = std::thread::Builder::new()
-        .name("signals".into())
-        .spawn(|| {
-            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            else {
-                return;
-            };
-            rt.block_on(async {
-                #[cfg(unix)]
-                let Ok(mut term) =
-                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-                else {
-                    return;
-                };
-                let next = async {
-                    #[cfg(unix)]
-                    tokio::select! {
-                        r = tokio::signal::ctrl_c() => r.is_ok(),
-                        r = term.recv() => r.is_some(),
-                    }
-                    #[cfg(not(unix))]
-                    tokio::signal::ctrl_c().await.is_ok()
-                };
-                if !next.await {
-                    return;
-                }
-                STOP.store(true, Ordering::SeqCst);
-                eprintln!(
-                    "\nharl-train: stopping after this step with a checkpoint (again to quit now)"
-                );
-                #[cfg(unix)]
-                tokio::select! {
-                    _ = tokio::signal::ctrl_c() => {},
-                    _ = term.recv() => {},
-                }
-                #[cfg(not(unix))]
-                let _ = tokio::signal::ctrl_c().await;
-                std::process::exit(130);
-            });
-        });
-    if let Err(e) = spawned {
+    let watching = harl::signal::watch("signals", |n| {
+        if n > 1 {
+            std::process::exit(130);
+        }
+        STOP.store(true, Ordering::SeqCst);
+        eprintln!("\nharl-train: stopping after this step with a checkpoint (again to quit now)");
+    });
+    if let Err(e) = watching {
         eprintln!("harl-train: warning: Ctrl-C will not checkpoint: {e}");
     }
 }
