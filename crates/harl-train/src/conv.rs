@@ -501,7 +501,13 @@ fn is_f32<const D: usize>(t: &Tensor<D>) -> bool {
 /// burn's own convolution everywhere (`HARL_TRAIN_CONV=burn`).
 fn burn_only() -> bool {
     static BURN: OnceLock<bool> = OnceLock::new();
-    *BURN.get_or_init(|| std::env::var("HARL_TRAIN_CONV").is_ok_and(|v| v == "burn"))
+    burn_asked("HARL_TRAIN_CONV", &BURN)
+}
+
+/// Whether the environment variable `var` says `burn` (read once into `cell`): a
+/// kernel of harl-train's then leaves its work to burn's own, for comparisons.
+pub(crate) fn burn_asked(var: &str, cell: &OnceLock<bool>) -> bool {
+    *cell.get_or_init(|| std::env::var(var).is_ok_and(|v| v == "burn"))
 }
 
 /// `conv(x, w)` without bias, symmetric padding `pad` and `stride` per axis; `None` when

@@ -23,7 +23,7 @@
 //! to burn's own batch norm and ReLU, as does every layer when `HARL_TRAIN_NORM=burn` is
 //! set (for comparing the two in one run).
 
-use crate::conv::{count, floats, tensor};
+use crate::conv::{burn_asked, count, floats, tensor};
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
@@ -87,6 +87,12 @@ struct Dims {
     n: usize,
     c: usize,
     hw: usize,
+}
+
+impl Dims {
+    fn of([n, c, h, w]: [usize; 4]) -> Self {
+        Self { n, c, hw: h * w }
+    }
 }
 
 fn stats(d: Dims, x: &[f32], eps: f64) -> Stats {
@@ -214,7 +220,6 @@ struct State {
     y: FlexTensor,
     gamma: Vec<f32>,
     stats: Stats,
-    dims: Dims,
     shape: [usize; 4],
     relu: bool,
 }
@@ -230,8 +235,9 @@ impl Backward<Flex, 3> for NormBackward {
         let dy = grads.consume::<Flex>(&ops.node);
         let s = ops.state;
         count();
+        let d = Dims::of(s.shape);
         let (dx, dgamma, dbeta) = backward_f32(
-            s.dims,
+            d,
             &floats(&s.x),
             &floats(&s.y),
             &floats(&dy),
@@ -239,7 +245,6 @@ impl Backward<Flex, 3> for NormBackward {
             &s.stats,
             s.relu,
         );
-        let d = s.dims;
         if let Some(node) = node_x {
             grads.register::<Flex>(node.id, tensor(dx, &s.shape));
         }
@@ -255,39 +260,42 @@ impl Backward<Flex, 3> for NormBackward {
 /// burn's own batch norm everywhere (`HARL_TRAIN_NORM=burn`).
 fn burn_only() -> bool {
     static BURN: OnceLock<bool> = OnceLock::new();
-    *BURN.get_or_init(|| std::env::var("HARL_TRAIN_NORM").is_ok_and(|v| v == "burn"))
-}
-
-fn values(t: &Tensor<1>) -> Vec<f32> {
-    t.clone()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("float parameters")
+    burn_asked("HARL_TRAIN_NORM", &BURN)
 }
 
 /// The training pass through this module's kernel, when it applies.
 fn try_train(bn: &BatchNorm, x: &Tensor<4>, relu: bool) -> Option<Tensor<4>> {
-    if burn_only() || x.dtype() != DType::F32 || !bn.training.is_enabled() {
+    let f32s = x.dtype() == DType::F32 && bn.gamma.val().dtype() == DType::F32;
+    if burn_only() || !f32s || !bn.training.is_enabled() {
         return None;
     }
-    let [n, c, h, w] = x.dims();
-    if n * c * h * w == 0 {
+    let shape = x.dims();
+    if shape.iter().product::<usize>() == 0 {
         return None;
     }
     let xa = x.clone().try_into_primitive::<Ad>().ok()?;
     let ga = bn.gamma.val().try_into_primitive::<Ad>().ok()?;
     let ba = bn.beta.val().try_into_primitive::<Ad>().ok()?;
-    let dims = Dims { n, c, hw: h * w };
-    let (gamma, beta) = (values(&bn.gamma.val()), values(&bn.beta.val()));
+    let dims = Dims::of(shape);
+    let gamma = floats(ga.primitive()).into_owned();
     count();
     let xs = floats(xa.primitive());
     let st = stats(dims, &xs, bn.epsilon);
     let y = tensor(
-        forward_f32(dims, &xs, &gamma, &beta, &st, relu),
-        &[n, c, h, w],
+        forward_f32(dims, &xs, &gamma, &floats(ba.primitive()), &st, relu),
+        &shape,
     );
     drop(xs);
+    // The running statistics, as burn's batch norm updates them.
+    let device = x.device();
+    let m = bn.momentum;
+    let blend = |state: &RunningState<Tensor<1>>, batch: &[f32]| {
+        let batch = Tensor::<1>::from_data(TensorData::new(batch.to_vec(), [dims.c]), &device);
+        let old = state.value_sync().to_device(&device);
+        state.update(old.mul_scalar(1.0 - m).add(batch.mul_scalar(m)).detach());
+    };
+    blend(&bn.running_mean, &st.mean);
+    blend(&bn.running_var, &st.var);
     let out = match NormBackward
         .prepare::<NoCheckpointing>([xa.node(), ga.node(), ba.node()])
         .compute_bound()
@@ -298,25 +306,14 @@ fn try_train(bn: &BatchNorm, x: &Tensor<4>, relu: bool) -> Option<Tensor<4>> {
                 x: xa.into_primitive(),
                 y: y.clone(),
                 gamma,
-                stats: st.clone(),
-                dims,
-                shape: [n, c, h, w],
+                stats: st,
+                shape,
                 relu,
             };
             prep.finish(state, y)
         }
         OpsKind::UnTracked(prep) => prep.finish(y),
     };
-    // The running statistics, as burn's batch norm updates them.
-    let device = x.device();
-    let m = bn.momentum;
-    let blend = |state: &RunningState<Tensor<1>>, batch: &[f32]| {
-        let batch = Tensor::<1>::from_data(TensorData::new(batch.to_vec(), [c]), &device);
-        let old = state.value_sync().to_device(&device);
-        state.update(old.mul_scalar(1.0 - m).add(batch.mul_scalar(m)).detach());
-    };
-    blend(&bn.running_mean, &st.mean);
-    blend(&bn.running_var, &st.var);
     Some(Tensor::from_primitive::<Ad>(out))
 }
 
